@@ -1,0 +1,248 @@
+"""All reads and writes of artefacts go through this module.
+
+* Parquet files carry key-value metadata (``lmln.*``): schema version, kind,
+  stage, the stage's params, the environment (canonical JSON and hash), seed
+  and package versions, so a shared file says how it was made.
+* Every write is atomic: the bytes go to a temporary file beside the target,
+  are flushed to disk, then renamed over it.  A killed stage never leaves a
+  half-written file under the final name, and the previous version stays
+  intact until the new one is complete.
+* Read failures become :class:`ArtifactError` naming the file and what to do.
+
+Points are stored as ``fixed_size_list<double>[dim]`` and paths as
+``list<fixed_size_list<double>[dim]>``: polars loads them as ``Array`` and
+``List(Array)``, pandas and DuckDB as nested lists.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import platform
+import tempfile
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .errors import ArtifactError
+
+SCHEMA_VERSION = "1"
+PREFIX = "lmln."
+_VERSION_PACKAGES = ("lmln-pipeline", "ompl", "numpy", "pyarrow", "torch")
+
+
+def package_versions() -> dict:
+    out = {"python": platform.python_version()}
+    for name in _VERSION_PACKAGES:
+        try:
+            out[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+# ---------------------------------------------------------------------------
+# atomic files
+
+
+@contextlib.contextmanager
+def atomic_path(target):
+    """Yield a temporary path beside ``target``; rename it over ``target`` on success."""
+    target = Path(target)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as exc:
+        raise ArtifactError(f"{target}: cannot write here ({exc.strerror}); check the folder's "
+                            f"permissions and free space") from None
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise ArtifactError(f"{target}: write failed ({exc.strerror or exc}); the previous version, "
+                            f"if any, is unchanged") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_bytes(target, data: bytes) -> None:
+    with atomic_path(target) as tmp:
+        tmp.write_bytes(data)
+
+
+def write_json(target, obj) -> None:
+    write_bytes(target, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def read_json(path) -> dict:
+    p = Path(path)
+    try:
+        return json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ArtifactError(f"{p}: not found; run the stage that makes it first "
+                            f"(`pipeline run all`)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ArtifactError(f"{p}: not valid JSON ({exc}); rerun the stage that makes it") from None
+
+
+# ---------------------------------------------------------------------------
+# arrow helpers
+
+
+def point_type(dim: int) -> pa.DataType:
+    return pa.list_(pa.float64(), dim)
+
+
+def path_type(dim: int) -> pa.DataType:
+    return pa.list_(point_type(dim))
+
+
+def points_array(points: np.ndarray) -> pa.Array:
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    n, dim = pts.shape
+    return pa.FixedSizeListArray.from_arrays(pa.array(pts.reshape(-1)), dim)
+
+
+def paths_array(paths, dim: int) -> pa.Array:
+    """A list of (m_i, dim) arrays as one ``list<fixed_size_list>`` column."""
+    lengths = np.array([len(p) for p in paths], dtype=np.int32)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    flat = (np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, dim) for p in paths])
+            if len(paths) and lengths.sum() else np.zeros((0, dim)))
+    inner = points_array(flat)
+    return pa.ListArray.from_arrays(pa.array(offsets), inner)
+
+
+def column_points(table: pa.Table, name: str) -> np.ndarray:
+    col = table.column(name).combine_chunks()
+    dim = col.type.list_size
+    return col.flatten().to_numpy(zero_copy_only=False).reshape(-1, dim)
+
+
+def column_paths(table: pa.Table, name: str) -> list[np.ndarray]:
+    col = table.column(name).combine_chunks()
+    dim = col.type.value_type.list_size
+    offsets = col.offsets.to_numpy()
+    flat = col.flatten().flatten().to_numpy(zero_copy_only=False).reshape(-1, dim)
+    return [flat[offsets[i]:offsets[i + 1]] for i in range(len(col))]
+
+
+# ---------------------------------------------------------------------------
+# metadata
+
+
+def make_metadata(kind: str, stage: str, params: dict, env, seed: int | None, extra=None) -> dict:
+    meta = {
+        "schema_version": SCHEMA_VERSION,
+        "kind": kind,
+        "stage": stage,
+        "params": json.dumps(params, sort_keys=True),
+        "env": env.canonical_json(),
+        "env_hash": env.hash,
+        "env_name": env.name,
+        "seed": json.dumps(seed),
+        "versions": json.dumps(package_versions(), sort_keys=True),
+        "extra": json.dumps(extra or {}, sort_keys=True),
+    }
+    return {f"{PREFIX}{k}".encode(): v.encode() for k, v in meta.items()}
+
+
+def decode_metadata(raw: dict | None) -> dict:
+    out = {}
+    for k, v in (raw or {}).items():
+        key = k.decode(errors="replace")
+        if key.startswith(PREFIX):
+            out[key[len(PREFIX):]] = v.decode(errors="replace")
+    for k in ("params", "seed", "versions", "extra"):
+        if k in out:
+            with contextlib.suppress(json.JSONDecodeError):
+                out[k] = json.loads(out[k])
+    return out
+
+
+# ---------------------------------------------------------------------------
+# parquet
+
+
+class ParquetSink:
+    """Streamed, atomic Parquet writer: append tables as row groups, commit on close."""
+
+    def __init__(self, target, schema: pa.Schema, metadata: dict):
+        self.target = Path(target)
+        self.schema = schema.with_metadata(metadata)
+        self._ctx = atomic_path(self.target)
+        self._writer = None
+
+    def __enter__(self):
+        self._tmp = self._ctx.__enter__()
+        self._writer = pq.ParquetWriter(self._tmp, self.schema, compression="zstd",
+                                        write_statistics=True)
+        return self
+
+    def write(self, table: pa.Table) -> None:
+        if table.num_rows:
+            self._writer.write_table(table.cast(self.schema.remove_metadata())
+                                     .replace_schema_metadata(self.schema.metadata))
+
+    def __exit__(self, exc_type, exc, tb):
+        self._writer.close()
+        return self._ctx.__exit__(exc_type, exc, tb)
+
+
+def write_table(target, table: pa.Table, metadata: dict) -> None:
+    with ParquetSink(target, table.schema, metadata) as sink:
+        sink.write(table)
+
+
+def read_metadata(path) -> dict:
+    p = Path(path)
+    try:
+        return decode_metadata(pq.read_schema(p).metadata)
+    except FileNotFoundError:
+        raise ArtifactError(f"{p}: not found; run the stage that makes it first "
+                            f"(`pipeline run all`)") from None
+    except (pa.ArrowException, OSError) as exc:
+        raise ArtifactError(f"{p}: not a readable Parquet file ({_first_line(exc)}); it may be "
+                            f"truncated or corrupted: rerun the stage that makes it") from None
+
+
+def read_table(path, kind: str | None = None, env=None) -> tuple[pa.Table, dict]:
+    """Read a whole artefact, checking schema version, kind and (optionally) environment."""
+    p = Path(path)
+    meta = read_metadata(p)
+    check_metadata(p, meta, kind, env)
+    try:
+        table = pq.read_table(p)
+    except (pa.ArrowException, OSError) as exc:
+        raise ArtifactError(f"{p}: cannot read its data ({_first_line(exc)}); the file is "
+                            f"truncated or corrupted: rerun the stage that makes it") from None
+    return table, meta
+
+
+def check_metadata(path, meta: dict, kind: str | None, env) -> None:
+    if "schema_version" not in meta:
+        raise ArtifactError(f"{path}: has no lmln metadata; it was not written by this pipeline")
+    if meta["schema_version"] != SCHEMA_VERSION:
+        raise ArtifactError(f"{path}: schema version {meta['schema_version']}, this pipeline reads "
+                            f"version {SCHEMA_VERSION}; regenerate it with this version")
+    if kind is not None and meta.get("kind") != kind:
+        raise ArtifactError(f"{path}: holds '{meta.get('kind')}' data, expected '{kind}'")
+    if env is not None and meta.get("env_hash") != env.hash:
+        raise ArtifactError(
+            f"{path}: made for environment '{meta.get('env_name')}' (hash {meta.get('env_hash')}), "
+            f"but the active one is '{env.name}' (hash {env.hash}); rerun the pipeline or switch "
+            f"'env:' in params.yaml")
+
+
+def _first_line(exc) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]

@@ -1,0 +1,69 @@
+"""One exception hierarchy for the whole tool.
+
+Every error a user can cause is a :class:`PipelineError` whose message says
+what is wrong and how to fix it.  The CLI maps each class to an exit code
+(documented in the README) and prints a traceback only with ``-v``.
+"""
+
+from __future__ import annotations
+
+
+class PipelineError(Exception):
+    """Base class: a problem the user can fix; the message says how."""
+
+    exit_code = 1
+
+
+class EnvironmentFileError(PipelineError):
+    """An environment YAML file is malformed or inconsistent."""
+
+    exit_code = 3
+
+    def __init__(self, path, key: str | None, problem: str):
+        self.path = str(path)
+        self.key = key
+        self.problem = problem
+        where = f"{self.path}: key '{key}'" if key else self.path
+        super().__init__(f"{where}: {problem}")
+
+
+class ParamsError(PipelineError):
+    """params.yaml has a wrong type, an out-of-range value or an unknown key."""
+
+    exit_code = 4
+
+
+class DagError(PipelineError):
+    """dvc.yaml is inconsistent (cycle, unknown stage, duplicate output, ...)."""
+
+    exit_code = 5
+
+
+class ArtifactError(PipelineError):
+    """An artefact is missing, corrupt, or made for another schema/environment."""
+
+    exit_code = 6
+
+
+class UnsolvableError(PipelineError):
+    """The planner cannot connect the start and goal regions."""
+
+    exit_code = 7
+
+
+class StageFailed(PipelineError):
+    """A stage command exited non-zero."""
+
+    exit_code = 8
+
+
+class RunLocked(PipelineError):
+    """Another `pipeline run` holds the workspace lock."""
+
+    exit_code = 9
+
+
+class InputError(PipelineError):
+    """A bad value on the command line (for instance a recall point in an obstacle)."""
+
+    exit_code = 2

@@ -1,0 +1,73 @@
+"""`pipeline inspect`: what an artefact is, how it was made, and what it holds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from . import artifacts as art
+from .errors import ArtifactError
+
+
+def _fmt(v) -> str:
+    return json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else str(v)
+
+
+def describe(path: Path) -> str:
+    if path.is_dir():
+        card = path / "card.json"
+        if not card.is_file():
+            raise ArtifactError(f"{path}: a directory without card.json; inspect a Parquet file or "
+                                f"a model directory")
+        return json.dumps(art.read_json(card), indent=2, sort_keys=True)
+    if path.suffix == ".json":
+        return json.dumps(art.read_json(path), indent=2, sort_keys=True)
+    meta = art.read_metadata(path)
+    try:
+        pf = pq.ParquetFile(path)
+        table = pf.read()
+    except (pa.ArrowException, OSError) as exc:
+        raise ArtifactError(f"{path}: cannot read its data ({exc}); the file is truncated or "
+                            f"corrupted") from None
+    lines = [f"{path}", f"  rows: {table.num_rows}   row groups: {pf.num_row_groups}   "
+             f"size: {path.stat().st_size} bytes"]
+    if meta:
+        lines.append("  made by:")
+        for key in ("kind", "stage", "schema_version", "env_name", "env_hash", "seed"):
+            if key in meta:
+                lines.append(f"    {key}: {_fmt(meta[key])}")
+        for key in ("params", "extra", "versions"):
+            if meta.get(key):
+                lines.append(f"    {key}: {_fmt(meta[key])}")
+    else:
+        lines.append("  (no lmln metadata: not written by this pipeline)")
+    lines.append("  columns:")
+    for field in table.schema:
+        lines.append(f"    {field.name}: {field.type}{_summary(table.column(field.name))}")
+    return "\n".join(lines)
+
+
+def _summary(col: pa.ChunkedArray) -> str:
+    t = col.type
+    if len(col) == 0:
+        return ""
+    if pa.types.is_integer(t) or pa.types.is_floating(t):
+        a = col.to_numpy()
+        return f"   min {a.min():.6g}  mean {a.mean():.6g}  max {a.max():.6g}"
+    if pa.types.is_string(t):
+        vals, counts = np.unique(np.asarray(col.to_pylist(), dtype=object).astype(str), return_counts=True)
+        top = ", ".join(f"{v}: {c}" for v, c in list(zip(vals, counts))[:6])
+        return f"   {top}"
+    if pa.types.is_list(t) or pa.types.is_large_list(t):
+        lens = pa.compute.list_value_length(col).to_numpy(zero_copy_only=False)
+        return f"   points per row: min {lens.min()}  median {int(np.median(lens))}  max {lens.max()}"
+    if pa.types.is_fixed_size_list(t):
+        pts = col.combine_chunks().flatten().to_numpy(zero_copy_only=False).reshape(-1, t.list_size)
+        lo = np.round(pts.min(axis=0), 4).tolist()
+        hi = np.round(pts.max(axis=0), 4).tolist()
+        return f"   range {lo} .. {hi}"
+    return ""

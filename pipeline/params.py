@@ -1,0 +1,225 @@
+"""params.yaml: typed, frozen, validated parameters for every stage.
+
+Each section of params.yaml maps to a frozen dataclass.  Unknown keys, wrong
+types and out-of-range values raise :class:`ParamsError` naming the key.
+``resources`` (worker count, backend) never changes an artefact, so no stage
+lists it as a param and changing it never makes a stage stale.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .errors import ParamsError
+
+PLANNERS = ("RRT", "RRTConnect", "RRTstar")
+SMOOTH_STEPS = ("reduce_vertices", "partial_shortcut", "rope_shortcut", "collapse_close_vertices",
+                "bspline", "simplify_max")
+BACKENDS = ("loky", "threading", "dask", "ray", "sequential")
+
+
+def spec(default, *, kind, lo=None, hi=None, choices=None, doc=""):
+    """A dataclass field carrying its own validation rule."""
+    meta = {"kind": kind, "lo": lo, "hi": hi, "choices": choices, "doc": doc}
+    if isinstance(default, list):
+        return field(default_factory=lambda: tuple(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class SampleParams:
+    n_pairs: int = spec(1100, kind=int, lo=1, doc="start/goal pairs to draw (paper: 1100)")
+    max_redraws: int = spec(100, kind=int, lo=0, doc="redraws of an endpoint inside an obstacle")
+
+
+@dataclass(frozen=True)
+class PlanParams:
+    planner: str = spec("RRT", kind=str, choices=PLANNERS)
+    restarts: int = spec(8, kind=int, lo=1, hi=1000, doc="independent solves per pair")
+    max_checks: int = spec(20000, kind=int, lo=10, doc="deterministic budget: motion checks per solve")
+    time_limit: float = spec(10.0, kind=float, lo=0.01, doc="wall-clock safety net per solve (s)")
+    range: float = spec(0.0, kind=float, lo=0.0, doc="RRT step; 0 lets OMPL choose")
+    goal_bias: float = spec(0.05, kind=float, lo=0.0, hi=1.0)
+    chunk_size: int = spec(32, kind=int, lo=1, doc="pairs per worker process (fixes the RNG streams)")
+    probe_pairs: int = spec(50, kind=int, lo=1, doc="stop if none of the first N pairs solves")
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    max_std: float = spec(2.0, kind=float, lo=0.0, doc="drop paths whose length is > k std from the mean")
+
+
+@dataclass(frozen=True)
+class SmoothParams:
+    steps: tuple = spec(["reduce_vertices", "partial_shortcut", "simplify_max"], kind=list,
+                        choices=SMOOTH_STEPS)
+    keep: str = spec("shortest", kind=str, choices=("shortest", "first"),
+                     doc="which restart to keep per pair")
+
+
+@dataclass(frozen=True)
+class MidpointParams:
+    depth: int = spec(3, kind=int, lo=1, hi=8, doc="hierarchy depth d: 2^d - 1 networks")
+
+
+@dataclass(frozen=True)
+class TrainParams:
+    n_test: int = spec(100, kind=int, lo=1, doc="pairs held out for evaluation")
+    val_fraction: float = spec(0.1, kind=float, lo=0.0, hi=0.5)
+    hidden_layers: int = spec(4, kind=int, lo=1, hi=16)
+    hidden_units: int = spec(30, kind=int, lo=1, hi=4096)
+    batch_size: int = spec(50, kind=int, lo=1)
+    lr: float = spec(0.003, kind=float, lo=1e-7, hi=1.0)
+    max_epochs: int = spec(300, kind=int, lo=1)
+    patience: int = spec(0, kind=int, lo=0, doc="stop after N epochs without validation gain; 0: never")
+    lr_decay: bool = spec(True, kind=bool, doc="cosine decay of the learning rate to max_epochs")
+
+
+@dataclass(frozen=True)
+class EvaluateParams:
+    planner: str = spec("RRT", kind=str, choices=PLANNERS)
+    max_checks: int = spec(20000, kind=int, lo=10)
+    time_limit: float = spec(10.0, kind=float, lo=0.01)
+    recall_repeats: int = spec(200, kind=int, lo=1, doc="timing repeats of the batched recall")
+    plot_paths: int = spec(20, kind=int, lo=0, doc="test paths drawn in the path plot")
+
+
+@dataclass(frozen=True)
+class Resources:
+    n_jobs: int = spec(2, kind=int, lo=-1, doc="worker processes; -1: all cores")
+    backend: str = spec("loky", kind=str, choices=BACKENDS)
+    address: str = spec("", kind=str, doc="scheduler address for the dask backend")
+
+
+SECTIONS: dict[str, type] = {
+    "sample": SampleParams,
+    "plan": PlanParams,
+    "filter": FilterParams,
+    "smooth": SmoothParams,
+    "midpoints": MidpointParams,
+    "train": TrainParams,
+    "evaluate": EvaluateParams,
+    "resources": Resources,
+}
+
+
+@dataclass(frozen=True)
+class Params:
+    env: str
+    seed: int
+    sample: SampleParams
+    plan: PlanParams
+    filter: FilterParams
+    smooth: SmoothParams
+    midpoints: MidpointParams
+    train: TrainParams
+    evaluate: EvaluateParams
+    resources: Resources
+    raw: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def section_dict(self, name: str) -> dict:
+        return to_plain(getattr(self, name))
+
+
+def to_plain(obj) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in fields(obj)}
+    if isinstance(obj, tuple):
+        return [to_plain(v) for v in obj]
+    return obj
+
+
+def _check_value(where: str, value, meta) -> Any:
+    kind = meta["kind"]
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ParamsError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParamsError(f"{where}: expected an integer, got {value!r}")
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ParamsError(f"{where}: expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ParamsError(f"{where}: expected a finite number, got {value!r}")
+    elif kind is str:
+        if not isinstance(value, str):
+            raise ParamsError(f"{where}: expected a string, got {value!r}")
+    elif kind is list:
+        if not isinstance(value, list) or not value:
+            raise ParamsError(f"{where}: expected a non-empty list, got {value!r}")
+        for v in value:
+            if meta["choices"] and v not in meta["choices"]:
+                raise ParamsError(f"{where}: unknown entry {v!r}; choose from {list(meta['choices'])}")
+        return tuple(value)
+    if meta["choices"] and value not in meta["choices"]:
+        raise ParamsError(f"{where}: unknown value {value!r}; choose from {list(meta['choices'])}")
+    if meta["lo"] is not None and value < meta["lo"]:
+        raise ParamsError(f"{where}: must be >= {meta['lo']}, got {value!r}")
+    if meta["hi"] is not None and value > meta["hi"]:
+        raise ParamsError(f"{where}: must be <= {meta['hi']}, got {value!r}")
+    return value
+
+
+def build_section(name: str, raw, source: str = "params.yaml"):
+    cls = SECTIONS[name]
+    raw = {} if raw is None else raw
+    if not isinstance(raw, dict):
+        raise ParamsError(f"{source}: key '{name}': expected a mapping, got {raw!r}")
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(raw) - set(known))
+    if unknown:
+        raise ParamsError(f"{source}: key '{name}.{unknown[0]}': unknown parameter; "
+                          f"known: {sorted(known)}")
+    values = {k: _check_value(f"{source}: key '{name}.{k}'", v, known[k].metadata)
+              for k, v in raw.items()}
+    return cls(**values)
+
+
+def parse_params(doc, source: str = "params.yaml") -> Params:
+    if not isinstance(doc, dict):
+        raise ParamsError(f"{source}: expected a YAML mapping at the top level")
+    allowed = {"env", "seed", *SECTIONS}
+    unknown = sorted(set(doc) - allowed)
+    if unknown:
+        raise ParamsError(f"{source}: key '{unknown[0]}': unknown section; known: {sorted(allowed)}")
+    env = doc.get("env")
+    if not isinstance(env, str) or not env:
+        raise ParamsError(f"{source}: key 'env': expected the path of an environment file, "
+                          f"e.g. data/envs/paper2d.yaml, got {env!r}")
+    seed = doc.get("seed", 1)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 < seed < 2**31:
+        raise ParamsError(f"{source}: key 'seed': expected an integer in 1..2^31-1, got {seed!r}")
+    sections = {name: build_section(name, doc.get(name), source) for name in SECTIONS}
+    return Params(env=env, seed=seed, raw=doc, **sections)
+
+
+def load_params(path="params.yaml") -> Params:
+    p = Path(path)
+    if not p.is_file():
+        raise ParamsError(f"{p}: not found; run from the project root, where params.yaml lives")
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        raise ParamsError(f"{p}: malformed YAML: {str(exc).splitlines()[0]}") from None
+    return parse_params(doc, str(p))
+
+
+def flat_params(doc: dict, prefix: str = "") -> dict:
+    """Flatten a nested mapping to dotted keys, as DVC stores params in dvc.lock."""
+    out = {}
+    for k, v in doc.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flat_params(v, key + "."))
+        else:
+            out[key] = v
+    return out
