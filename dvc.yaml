@@ -123,3 +123,68 @@ stages:
       - midpoints
     outs:
       - data/midpoints.parquet
+  train:
+    desc: "One MLP per node of the midpoint hierarchy, trained together as one batched model"
+    cmd: python -m stages.train
+    deps:
+      - ${env}
+      - data/midpoints.parquet
+      - stages/train.py
+      - pipeline/artifacts.py
+      - pipeline/env.py
+      - pipeline/errors.py
+      - pipeline/geometry.py
+      - pipeline/nets.py
+      - pipeline/parallel.py
+      - pipeline/params.py
+      - pipeline/paths.py
+      - pipeline/plots.py
+      - pipeline/progress.py
+      - pipeline/recall.py
+      - pipeline/stage_main.py
+      - pipeline/training.py
+    params:
+      - seed
+      - train
+    outs:
+      - models/lmln
+      - reports/train_timing.json:
+          cache: false
+  evaluate:
+    desc: "Recall the test pairs, check them exactly, repair, compare with RRT; plots and MCAP"
+    cmd: python -m stages.evaluate
+    deps:
+      - ${env}
+      - data/midpoints.parquet
+      - models/lmln
+      - reports/train_timing.json
+      - stages/evaluate.py
+      - pipeline/artifacts.py
+      - pipeline/env.py
+      - pipeline/errors.py
+      - pipeline/evaluation.py
+      - pipeline/geometry.py
+      - pipeline/mcap_export.py
+      - pipeline/nets.py
+      - pipeline/parallel.py
+      - pipeline/params.py
+      - pipeline/paths.py
+      - pipeline/planning.py
+      - pipeline/plots.py
+      - pipeline/progress.py
+      - pipeline/recall.py
+      - pipeline/stage_main.py
+      - pipeline/training.py
+      - pipeline/worker.py
+    params:
+      - seed
+      - smooth
+      - evaluate
+    outs:
+      - reports/evaluate.parquet
+      - reports/evaluate.mcap
+    metrics:
+      - metrics/evaluate.json:
+          cache: false
+    plots:
+      - plots

@@ -32,10 +32,10 @@ train:
   hidden_layers: 4     # the paper's Table 2: 4 hidden layers of 30 ReLU units
   hidden_units: 30
   batch_size: 50
-  lr: 0.003
+  lr: 0.001
   max_epochs: 300
   patience: 0
-  lr_decay: true
+  lr_decay: false
 
 evaluate:
   planner: RRT

@@ -242,12 +242,13 @@ def parse_env(doc, path="<environment>") -> Environment:
 
 
 def _region_has_free_point(env: Environment, region: Region, per_axis: int = 9) -> bool:
-    """True if a grid of points over the region (plus random ones) has a free point."""
-    axes = [np.linspace(lo, hi, per_axis if env.dimension <= 3 else 3)
-            for lo, hi in zip(region.low, region.high)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, env.dimension)
-    extra = region.sample(np.random.default_rng(0), 512)
-    return bool(env.free(np.vstack([grid, extra])).any())
+    """True if a grid of points over the region (dimension <= 3) or random ones has a free point."""
+    rng = np.random.default_rng(0)
+    points = [region.sample(rng, 512)]
+    if env.dimension <= 3:
+        axes = [np.linspace(lo, hi, per_axis) for lo, hi in zip(region.low, region.high)]
+        points.append(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, env.dimension))
+    return bool(env.free(np.vstack(points)).any())
 
 
 def load_env(path) -> Environment:

@@ -1,0 +1,215 @@
+"""The networks N_k and their training.
+
+All 2^d - 1 networks of the hierarchy train *together* as one batched model:
+every layer is a stack of K weight matrices applied with one ``baddbmm``.
+The parameters of different networks are disjoint and Adam is element-wise,
+so this is exactly K separate trainings that share a mini-batch order, at
+the per-step cost of one.  At this size a step's cost is framework overhead,
+not arithmetic (FINDINGS.md), so batching the networks is the main speed-up.
+
+Training is teacher-forced as in the paper (eq. 6-11): network k learns from
+the *true* endpoints of its interval, not from its parents' recalls.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class TrainConfig:
+    hidden_layers: int = 4
+    hidden_units: int = 30
+    batch_size: int = 50
+    lr: float = 3e-3
+    max_epochs: int = 300
+    patience: int = 0
+    lr_decay: bool = True
+    seed: int = 1
+
+
+class BatchedMLP:
+    """K independent MLPs (in -> hidden x L -> out, ReLU) evaluated as one.
+
+    All weights and biases live in one flat tensor (views per layer), so Adam
+    updates every parameter of every network with a handful of element-wise
+    ops.  Gradients are computed by hand (:meth:`backward`), which costs a
+    third of autograd's per-step overhead at this size; a test checks them
+    against autograd.
+    """
+
+    def __init__(self, k: int, n_in: int, n_out: int, hidden_layers: int, hidden_units: int,
+                 generator: torch.Generator | None = None):
+        self.sizes = [n_in] + [hidden_units] * hidden_layers + [n_out]
+        self.k = k
+        self.shapes = []
+        for a, b in zip(self.sizes, self.sizes[1:]):
+            self.shapes += [(k, a, b), (k, 1, b)]
+        n = sum(math.prod(s) for s in self.shapes)
+        self.flat = torch.empty(n)
+        self.grad = torch.zeros(n)
+        self.params = self._views(self.flat)
+        self.grads = self._views(self.grad)
+        for i, (a, _b) in enumerate(zip(self.sizes, self.sizes[1:])):
+            bound = 1.0 / math.sqrt(a)  # torch.nn.Linear's init, per network
+            for t in self.params[2 * i:2 * i + 2]:
+                t.uniform_(-bound, bound, generator=generator)
+
+    def _views(self, buf):
+        out, o = [], 0
+        for s in self.shapes:
+            n = math.prod(s)
+            out.append(buf[o:o + n].view(s))
+            o += n
+        return out
+
+    @property
+    def n_layers(self) -> int:
+        return len(self.shapes) // 2
+
+    def forward(self, x, keep: bool = False):
+        """x: (K, B, n_in) -> (K, B, n_out); with ``keep``, also every layer's output."""
+        acts = [x]
+        last = self.n_layers - 1
+        for i in range(self.n_layers):
+            x = torch.baddbmm(self.params[2 * i + 1], x, self.params[2 * i])
+            if i < last:
+                x = torch.relu(x)
+            if keep:
+                acts.append(x)
+        return (x, acts) if keep else x
+
+    def backward(self, acts, dout) -> None:
+        """Write d(loss)/d(params) into ``self.grad`` given d(loss)/d(output)."""
+        d = dout
+        for i in reversed(range(self.n_layers)):
+            torch.bmm(acts[i].transpose(1, 2), d, out=self.grads[2 * i])
+            torch.sum(d, dim=1, keepdim=True, out=self.grads[2 * i + 1])
+            if i > 0:
+                d = torch.bmm(d, self.params[2 * i].transpose(1, 2))
+                d.mul_(acts[i] > 0)
+
+    def numpy_layers(self):
+        return [(self.params[2 * i].numpy().copy(), self.params[2 * i + 1].numpy()[:, 0, :].copy())
+                for i in range(self.n_layers)]
+
+    def state_dict(self) -> dict:
+        out = {}
+        for i in range(self.n_layers):
+            out[f"layers.{i}.weight"] = self.params[2 * i].clone()
+            out[f"layers.{i}.bias"] = self.params[2 * i + 1][:, 0, :].clone()
+        return out
+
+
+class Adam:
+    """Adam (Kingma & Ba) on one flat parameter tensor; same update as torch.optim.Adam."""
+
+    def __init__(self, flat, grad, lr, betas=(0.9, 0.999), eps=1e-8):
+        self.flat, self.grad = flat, grad
+        self.lr, self.b1, self.b2, self.eps = lr, betas[0], betas[1], eps
+        self.m = torch.zeros_like(flat)
+        self.v = torch.zeros_like(flat)
+        self.t = 0
+
+    def step(self, lr: float | None = None) -> None:
+        self.t += 1
+        lr = self.lr if lr is None else lr
+        self.m.mul_(self.b1).add_(self.grad, alpha=1 - self.b1)
+        self.v.mul_(self.b2).addcmul_(self.grad, self.grad, value=1 - self.b2)
+        denom = (self.v / (1 - self.b2 ** self.t)).sqrt_().add_(self.eps)
+        self.flat.addcdiv_(self.m, denom, value=-lr / (1 - self.b1 ** self.t))
+
+
+def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig):
+    """Train K networks on (K, N, in) -> (K, N, out) arrays (already normalised).
+
+    Returns (model, curves, info): curves holds per-epoch train and validation
+    MSE per network; each network's returned weights are those of its epoch of
+    lowest validation loss (the last epoch if there is no validation set), so
+    the epoch count is chosen by validation loss, per network.
+    """
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny matrices: one thread is faster, and results never depend on it
+    try:
+        with torch.no_grad():
+            return _train(x_train, y_train, x_val, y_val, cfg)
+    finally:
+        torch.set_num_threads(prev_threads)
+
+
+def _train(x_train, y_train, x_val, y_val, cfg):
+    k, n, n_in = x_train.shape
+    n_out = y_train.shape[2]
+    gen = torch.Generator().manual_seed(cfg.seed)
+    model = BatchedMLP(k, n_in, n_out, cfg.hidden_layers, cfg.hidden_units, generator=gen)
+    xt = torch.as_tensor(x_train, dtype=torch.float32)
+    yt = torch.as_tensor(y_train, dtype=torch.float32)
+    has_val = x_val is not None and x_val.shape[1] > 0
+    xv = torch.as_tensor(x_val, dtype=torch.float32) if has_val else None
+    yv = torch.as_tensor(y_val, dtype=torch.float32) if has_val else None
+    opt = Adam(model.flat, model.grad, cfg.lr)
+    steps_per_epoch = max(1, math.ceil(n / cfg.batch_size))
+    total_steps = steps_per_epoch * cfg.max_epochs
+    curves = {"epoch": [], "train": [], "val": []}
+    # each network keeps the weights of its own best validation epoch, so the
+    # networks stay independent trainings (no shared choice of epoch)
+    best_val = torch.full((k,), math.inf)
+    best_params = [p.clone() for p in model.params]
+    best_epoch = torch.zeros(k, dtype=torch.int64)
+    since_best = 0
+    step = 0
+    t0 = time.perf_counter()
+    for epoch in range(cfg.max_epochs):
+        perm = torch.randperm(n, generator=gen)
+        train_sum = torch.zeros(k)
+        for s in range(steps_per_epoch):
+            idx = perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]
+            x, y = xt[:, idx], yt[:, idx]
+            pred, acts = model.forward(x, keep=True)
+            err = pred - y
+            train_sum += (err * err).sum(dim=(1, 2)) / n_out
+            model.backward(acts, err * (2.0 / (len(idx) * n_out)))  # d(sum of per-net MSE)
+            lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total_steps)) if cfg.lr_decay else None
+            opt.step(lr)
+            step += 1
+        curves["epoch"].append(epoch + 1)
+        curves["train"].append((train_sum / n).tolist())
+        if has_val:
+            val = ((model.forward(xv) - yv) ** 2).mean(dim=(1, 2))
+            curves["val"].append(val.tolist())
+            better = val < best_val
+            if bool(better.any()):
+                best_val = torch.where(better, val, best_val)
+                best_epoch = torch.where(better, epoch + 1, best_epoch)
+                for bp, p in zip(best_params, model.params):
+                    bp[better] = p[better]
+                since_best = 0
+            else:
+                since_best += 1
+                if cfg.patience and since_best >= cfg.patience:
+                    break
+    seconds = time.perf_counter() - t0
+    if has_val:
+        for bp, p in zip(best_params, model.params):
+            p.copy_(bp)
+        best_epochs = best_epoch.tolist()
+    else:
+        best_epochs = [len(curves["epoch"])] * k
+    info = {"epochs_run": len(curves["epoch"]), "best_epoch": max(best_epochs),
+            "best_epochs": best_epochs, "steps": step, "train_seconds": seconds}
+    return model, curves, info
+
+
+def forward_numpy(layers, x):
+    """Reference numpy forward of K networks: x (K, B, in) -> (K, B, out)."""
+    last = len(layers) - 1
+    for i, (w, b) in enumerate(layers):
+        x = np.matmul(x, w) + b[:, None, :]
+        if i < last:
+            x = np.maximum(x, 0.0)
+    return x

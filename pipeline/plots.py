@@ -1,0 +1,170 @@
+"""PNG plots, like the paper's figures: learning curves (Fig. 5a), recalled
+midpoints against true ones (Fig. 5b, 6b, 7b), recalled paths beside RRT paths
+in the environment (Fig. 8 in 2D, Fig. 10 in 3D)."""
+
+from __future__ import annotations
+
+import io
+import itertools
+from pathlib import Path
+
+import numpy as np
+
+from . import artifacts as art
+from .geometry import Box, Sphere
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, target: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight", metadata={"Software": None})
+    _plt().close(fig)
+    art.write_bytes(target, buf.getvalue())
+
+
+def learning_curves(target: Path, curves: dict, k: int) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    epochs = np.asarray(curves["epoch"])
+    train = np.asarray(curves["train"])
+    val = np.asarray(curves["val"]) if curves["val"] else None
+    colors = plt.cm.viridis(np.linspace(0, 0.9, k))
+    for net in range(k):
+        ax.plot(epochs, train[:, net], color=colors[net], lw=1.2, label=f"N{net + 1} train")
+        if val is not None:
+            ax.plot(epochs, val[:, net], color=colors[net], lw=1.0, ls="--", label=f"N{net + 1} val")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE (normalised coordinates)")
+    ax.set_title("Learning curves: training (solid) and validation (dashed)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(ncol=2 if k > 3 else 1, fontsize=7)
+    _save(fig, target)
+
+
+# ---------------------------------------------------------------------------
+# environment drawing
+
+
+def _draw_env_2d(ax, env, plt):
+    from matplotlib.patches import Circle, Rectangle
+
+    lo, hi = env.bounds.low, env.bounds.high
+    for reg, color, label in ((env.start_region, "tab:green", "start region"),
+                              (env.goal_region, "tab:red", "goal region")):
+        ax.add_patch(Rectangle(reg.low, reg.high[0] - reg.low[0], reg.high[1] - reg.low[1],
+                               color=color, alpha=0.12, label=label))
+    for o, oi in zip(env.obstacles, env.inflated()):
+        if isinstance(o, Box):
+            ax.add_patch(Rectangle(oi.low, oi.high[0] - oi.low[0], oi.high[1] - oi.low[1],
+                                   fill=False, ls=":", ec="0.5"))
+            ax.add_patch(Rectangle(o.low, o.high[0] - o.low[0], o.high[1] - o.low[1], color="0.25"))
+        else:
+            ax.add_patch(Circle(o.center[:2], oi.radius, fill=False, ls=":", ec="0.5"))
+            ax.add_patch(Circle(o.center[:2], o.radius, color="0.25"))
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+
+
+def _box_faces(lo, hi):
+    c = np.array(list(itertools.product(*zip(lo, hi))))  # 8 corners, index bits = (x, y, z)
+    quads = [(0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5)]
+    return [c[list(q)] for q in quads]
+
+
+def _draw_env_3d(ax, env):
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    for o in env.obstacles:
+        if isinstance(o, Box):
+            ax.add_collection3d(Poly3DCollection(_box_faces(o.low, o.high), facecolor="0.55",
+                                                 edgecolor="0.3", alpha=0.35, lw=0.4))
+        elif isinstance(o, Sphere):
+            u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
+            c, r = o.center, o.radius
+            ax.plot_wireframe(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v),
+                              c[2] + r * np.cos(v), color="0.4", lw=0.4)
+    for reg, color in ((env.start_region, "tab:green"), (env.goal_region, "tab:red")):
+        ax.add_collection3d(Poly3DCollection(_box_faces(reg.low, reg.high), facecolor=color,
+                                             alpha=0.08, edgecolor=color, lw=0.3))
+    lo, hi = env.bounds.low, env.bounds.high
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_zlabel("z")
+
+
+def paths_plot(target: Path, env, recalled: np.ndarray, rrt: list, collided: np.ndarray,
+               title: str) -> None:
+    """Recalled paths (blue, red where they collide) beside smoothed RRT paths (orange)."""
+    plt = _plt()
+    if env.dimension == 2:
+        fig, ax = plt.subplots(figsize=(6.4, 6.4))
+        _draw_env_2d(ax, env, plt)
+        for path in rrt:
+            ax.plot(path[:, 0], path[:, 1], color="tab:orange", lw=1.0, alpha=0.8)
+        for path, bad in zip(recalled, collided):
+            ax.plot(path[:, 0], path[:, 1], "-o", color="tab:red" if bad else "tab:blue", lw=1.2,
+                    ms=2.5, alpha=0.9)
+    else:
+        fig = plt.figure(figsize=(7.5, 7))
+        ax = fig.add_subplot(projection="3d")
+        _draw_env_3d(ax, env)
+        for path in rrt:
+            ax.plot(path[:, 0], path[:, 1], path[:, 2], color="tab:orange", lw=1.0, alpha=0.8)
+        for path, bad in zip(recalled, collided):
+            ax.plot(path[:, 0], path[:, 1], path[:, 2], "-o", color="tab:red" if bad else "tab:blue",
+                    lw=1.2, ms=2.0)
+        ax.view_init(elev=22, azim=-60)
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color="tab:blue", marker="o", ms=3, label="recalled (L-MLN)"),
+               Line2D([], [], color="tab:orange", label="RRT + smoothing"),
+               Line2D([], [], color="tab:red", marker="o", ms=3, label="recalled, colliding")]
+    ax.legend(handles=handles, loc="upper right", fontsize=8)
+    ax.set_title(title, fontsize=10)
+    _save(fig, target)
+
+
+def midpoints_plot(target: Path, env, true_pts: np.ndarray, recalled_pts: np.ndarray) -> None:
+    """One panel per network: true targets (black) against recalled points (blue), Fig. 5b-7b.
+
+    ``true_pts`` and ``recalled_pts`` have shape (K, n, dim); 3D shows x-y.
+    """
+    plt = _plt()
+    k = len(true_pts)
+    cols = min(k, 4)
+    rows = int(np.ceil(k / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 3.4 * rows), squeeze=False)
+    for net in range(k):
+        ax = axes[net // cols][net % cols]
+        if env.dimension == 2:
+            _draw_env_2d(ax, env, plt)
+        else:
+            ax.set_xlim(env.bounds.low[0], env.bounds.high[0])
+            ax.set_ylim(env.bounds.low[1], env.bounds.high[1])
+            ax.set_aspect("equal")
+        t, r = true_pts[net], recalled_pts[net]
+        ax.plot(np.stack([t[:, 0], r[:, 0]]), np.stack([t[:, 1], r[:, 1]]), color="0.6", lw=0.5)
+        ax.scatter(t[:, 0], t[:, 1], s=6, color="black", label="true")
+        ax.scatter(r[:, 0], r[:, 1], s=6, color="tab:blue", label="recalled")
+        err = np.median(np.linalg.norm(t - r, axis=1))
+        ax.set_title(f"N{net + 1}: median error {err:.3g}", fontsize=9)
+        ax.tick_params(labelsize=7)
+    for j in range(k, rows * cols):
+        axes[j // cols][j % cols].axis("off")
+    axes[0][0].legend(fontsize=7, loc="lower left")
+    fig.suptitle("Recalled midpoints against true ones (test pairs, teacher-forced inputs"
+                 + (", x-y view" if env.dimension == 3 else "") + ")", fontsize=10)
+    _save(fig, target)

@@ -1,0 +1,175 @@
+"""The train stage: split pairs, train the 2^d - 1 networks, save model, card and curves."""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from . import artifacts as art
+from . import paths
+from .env import Environment, load_env
+from .errors import ParamsError
+from .nets import TrainConfig, train_batched
+from .parallel import derive_seed
+from .params import Params
+from .recall import CARD_VERSION
+
+
+def say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def file_md5(path) -> str:
+    h = hashlib.md5()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def split_pairs(pair_ids: np.ndarray, n_test: int, val_fraction: float, seed: int):
+    """Deterministic pair-level split: (train, val, test) pair ids, each sorted.
+
+    Decided by a seeded permutation of the sorted unique ids, so the split is a
+    function of the ids and the seed alone, never of file order.
+    """
+    ids = np.unique(pair_ids)
+    perm = np.random.default_rng(derive_seed(seed, "split")).permutation(ids)
+    test = np.sort(perm[:n_test])
+    rest = perm[n_test:]
+    n_val = int(round(val_fraction * len(rest)))
+    return np.sort(rest[n_val:]), np.sort(rest[:n_val]), test
+
+
+class MidpointData:
+    """The midpoint tables as dense arrays: X (K, n_pairs, 2 dim), Y (K, n_pairs, dim).
+
+    Rows of every network are aligned by pair id, so one index selects the same
+    pairs in all K tables without copying per network.
+    """
+
+    def __init__(self, table: pa.Table, dim: int):
+        net = table.column("network").to_numpy()
+        pid = table.column("pair_id").to_numpy()
+        self.k = int(net.max()) if len(net) else 0
+        order = np.lexsort((pid, net))
+        self.pair_ids = np.unique(pid)
+        n = len(self.pair_ids)
+        if len(table) != self.k * n:
+            raise ValueError("midpoint table is not complete: every network needs every pair")
+        a = art.column_points(table, "input_a")[order].reshape(self.k, n, dim)
+        b = art.column_points(table, "input_b")[order].reshape(self.k, n, dim)
+        self.x = np.concatenate([a, b], axis=2)
+        self.y = art.column_points(table, "target")[order].reshape(self.k, n, dim)
+
+    def rows(self, ids: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self.pair_ids, ids)
+
+
+def normalise(points: np.ndarray, env: Environment) -> np.ndarray:
+    low = np.asarray(env.bounds.low)
+    high = np.asarray(env.bounds.high)
+    return (points - (low + high) / 2) / ((high - low) / 2)
+
+
+def run_train(params: Params, root: Path = Path(".")) -> dict:
+    env = load_env(root / params.env)
+    table, meta = art.read_table(root / paths.MIDPOINTS, "midpoints", env)
+    depth = int(meta["params"]["depth"])
+    tp = params.train
+    data = MidpointData(table, env.dimension)
+    n_pairs = len(data.pair_ids)
+    if tp.n_test >= n_pairs:
+        raise ParamsError(f"params.yaml: key 'train.n_test': {tp.n_test} test pairs leave none to "
+                          f"train on ({n_pairs} pairs in {paths.MIDPOINTS}); lower it or raise "
+                          f"sample.n_pairs")
+    train_ids, val_ids, test_ids = split_pairs(data.pair_ids, tp.n_test, tp.val_fraction, params.seed)
+    if tp.batch_size > len(train_ids):
+        raise ParamsError(f"params.yaml: key 'train.batch_size': {tp.batch_size} is larger than the "
+                          f"{len(train_ids)} training pairs; lower it")
+    dim = env.dimension
+    xn = np.concatenate([normalise(data.x[..., :dim], env), normalise(data.x[..., dim:], env)], axis=2)
+    yn = normalise(data.y, env)
+    tr, va = data.rows(train_ids), data.rows(val_ids)
+    cfg = TrainConfig(hidden_layers=tp.hidden_layers, hidden_units=tp.hidden_units,
+                      batch_size=tp.batch_size, lr=tp.lr, max_epochs=tp.max_epochs,
+                      patience=tp.patience, lr_decay=tp.lr_decay,
+                      seed=derive_seed(params.seed, "train"))
+    model, curves, info = train_batched(xn[:, tr], yn[:, tr], xn[:, va], yn[:, va], cfg)
+    save_model(root / paths.MODEL_DIR, model, curves, info, env, depth, params,
+               dataset_md5=file_md5(root / paths.MIDPOINTS),
+               split={"n_train": len(train_ids), "n_val": len(val_ids), "n_test": len(test_ids),
+                      "test_pair_ids": test_ids.tolist()})
+    art.write_json(root / paths.TRAIN_TIMING, {
+        "train_seconds": info["train_seconds"], "epochs_run": info["epochs_run"],
+        "steps": info["steps"], "networks": data.k, "train_pairs": len(train_ids),
+        "note": "wall-clock time varies run to run; it is kept out of the model card"})
+    final_val = ([curves["val"][e - 1][j] for j, e in enumerate(info["best_epochs"])]
+                 if curves["val"] else None)
+    say(f"train: {data.k} networks on {len(train_ids)} pairs ({len(val_ids)} validation, "
+        f"{len(test_ids)} held out), {info['epochs_run']} epochs in {info['train_seconds']:.2f} s; "
+        f"best validation epochs {info['best_epochs']}")
+    return {**info, "final_val": final_val}
+
+
+def save_model(model_dir: Path, model, curves, info, env, depth, params: Params, dataset_md5: str,
+               split: dict) -> None:
+    from safetensors.numpy import save as st_save
+
+    weights = {k: v.numpy() for k, v in model.state_dict().items()}
+    blob = st_save(weights)
+    art.write_bytes(model_dir / "weights.safetensors", blob)
+    k = model.k
+    epochs = curves["epoch"]
+    rows = {"epoch": [], "network": [], "train_loss": [], "val_loss": []}
+    for e_i, e in enumerate(epochs):
+        for net in range(k):
+            rows["epoch"].append(e)
+            rows["network"].append(net + 1)
+            rows["train_loss"].append(curves["train"][e_i][net])
+            rows["val_loss"].append(curves["val"][e_i][net] if curves["val"] else None)
+    table = pa.table({"epoch": pa.array(rows["epoch"], pa.int32()),
+                      "network": pa.array(rows["network"], pa.int32()),
+                      "train_loss": pa.array(rows["train_loss"], pa.float64()),
+                      "val_loss": pa.array(rows["val_loss"], pa.float64())})
+    meta = art.make_metadata("learning_curves", "train", params.section_dict("train"), env,
+                             params.seed, {k_: v for k_, v in info.items() if k_ != "train_seconds"})
+    art.write_table(model_dir / "learning_curves.parquet", table, meta)
+    best = [e - 1 for e in info["best_epochs"]]
+    card = {
+        "card_version": CARD_VERSION,
+        "depth": depth,
+        "dimension": env.dimension,
+        "networks": k,
+        "architecture": {"inputs": 2 * env.dimension, "outputs": env.dimension,
+                         "hidden_layers": params.train.hidden_layers,
+                         "hidden_units": params.train.hidden_units, "activation": "relu",
+                         "layout": "layers.i.weight (K, in, out), layers.i.bias (K, out); "
+                                   "network k = 1..K in heap order"},
+        "normalisation": {"low": list(env.bounds.low), "high": list(env.bounds.high),
+                          "rule": "x_n = (x - (low + high) / 2) / ((high - low) / 2)"},
+        "environment": env.to_json(),
+        "env_hash": env.hash,
+        "dataset": {"path": paths.MIDPOINTS, "md5": dataset_md5},
+        "split": split,
+        "training": {
+            "params": params.section_dict("train"), "seed": params.seed,
+            "epochs_run": info["epochs_run"], "best_epoch": info["best_epoch"], "steps": info["steps"],
+            "best_epochs": info["best_epochs"],
+            "train_loss_at_best": [curves["train"][e][j] for j, e in enumerate(best)],
+            "val_loss_at_best": [curves["val"][e][j] for j, e in enumerate(best)] if curves["val"] else None,
+        },
+        "weights_sha256": hashlib.sha256(blob).hexdigest(),
+    }
+    art.write_json(model_dir / "card.json", card)
+    write_curves_plot(model_dir / "learning_curves.png", curves, k)
+
+
+def write_curves_plot(target: Path, curves: dict, k: int) -> None:
+    from .plots import learning_curves
+
+    learning_curves(target, curves, k)

@@ -1,0 +1,124 @@
+"""Shared fixtures: tiny problems and throw-away workspaces that look like a fresh clone."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+PIPELINE = [sys.executable, "-m", "pipeline.cli"]
+
+TINY_2D = {
+    "name": "tiny2d", "dimension": 2,
+    "bounds": {"low": [-1.0, -1.0], "high": [1.0, 1.0]},
+    "start_region": {"low": [-1.0, 0.5], "high": [-0.5, 1.0]},
+    "goal_region": {"low": [0.5, -1.0], "high": [1.0, -0.5]},
+    "inflation": 0.1,
+    "obstacles": [
+        {"box": {"low": [-0.6, -0.6], "high": [0.2, 0.2]}},
+        {"box": {"low": [-0.05, 0.55], "high": [0.15, 1.0]}},
+        {"sphere": {"center": [0.33, -0.3], "radius": 0.12}},
+    ],
+}
+TINY_3D = {
+    "name": "tiny3d", "dimension": 3,
+    "bounds": {"low": [0.0, 0.0, 0.0], "high": [20.0, 20.0, 20.0]},
+    "start_region": {"low": [0.0, 15.0, 15.0], "high": [5.0, 20.0, 20.0]},
+    "goal_region": {"low": [15.0, 0.0, 0.0], "high": [20.0, 5.0, 5.0]},
+    "inflation": 1.0,
+    "obstacles": [
+        {"box": {"low": [8.0, 6.0, 6.0], "high": [12.0, 14.0, 14.0]}},
+        {"sphere": {"center": [4.0, 8.0, 8.0], "radius": 2.0}},
+    ],
+}
+
+# small sizes: every stage runs in seconds
+TINY_PARAMS = {
+    "seed": 11,
+    "sample": {"n_pairs": 40},
+    "plan": {"restarts": 2, "chunk_size": 8, "max_checks": 5000},
+    "midpoints": {"depth": 2},
+    "train": {"n_test": 8, "max_epochs": 15, "batch_size": 8},
+    "evaluate": {"recall_repeats": 10, "plot_paths": 5},
+    "resources": {"n_jobs": 2},
+}
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+class Workspace:
+    """A copy of the project's code, dvc.yaml and envs in a temp dir, with its own params."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def write_env(self, doc: dict, name: str | None = None) -> str:
+        rel = f"data/envs/{name or doc['name']}.yaml"
+        (self.path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (self.path / rel).write_text(yaml.safe_dump(doc, sort_keys=False))
+        return rel
+
+    def write_params(self, env_rel: str, **over) -> dict:
+        base = yaml.safe_load((ROOT / "params.yaml").read_text())
+        doc = deep_merge(deep_merge(base, {"env": env_rel, **TINY_PARAMS}), over)
+        (self.path / "params.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+        return doc
+
+    def params(self):
+        from pipeline.params import load_params
+
+        return load_params(self.path / "params.yaml")
+
+    def cli(self, *args, check=False, timeout=600, env=None):
+        e = dict(os.environ)
+        e.pop("PIPELINE_VERBOSE", None)
+        e.update(env or {})
+        proc = subprocess.run([*PIPELINE, *args], cwd=self.path, capture_output=True, text=True,
+                              timeout=timeout, env=e)
+        if check and proc.returncode != 0:
+            raise AssertionError(f"pipeline {' '.join(args)} failed ({proc.returncode}):\n"
+                                 f"{proc.stdout}\n{proc.stderr}")
+        return proc
+
+    def file(self, rel: str) -> Path:
+        return self.path / rel
+
+
+def make_workspace(tmp_path: Path) -> Workspace:
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    for name in ("pipeline", "stages"):
+        shutil.copytree(ROOT / name, ws / name, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "dvc.yaml", ws / "dvc.yaml")
+    shutil.copytree(ROOT / "data" / "envs", ws / "data" / "envs")
+    return Workspace(ws)
+
+
+@pytest.fixture
+def workspace(tmp_path) -> Workspace:
+    return make_workspace(tmp_path)
+
+
+@pytest.fixture
+def ws2d(workspace) -> Workspace:
+    rel = workspace.write_env(TINY_2D)
+    workspace.write_params(rel)
+    return workspace
+
+
+@pytest.fixture
+def ws3d(workspace) -> Workspace:
+    rel = workspace.write_env(TINY_3D)
+    workspace.write_params(rel)
+    return workspace

@@ -1,0 +1,137 @@
+"""Evaluation: exact collision checks, repair with real OMPL, the MCAP file, and the
+whole pipeline end to end through the CLI."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import jsonschema
+import numpy as np
+import polars as pl
+import pytest
+from mcap.reader import make_reader
+
+from conftest import TINY_2D
+from pipeline import paths
+from pipeline.env import parse_env
+from pipeline.evaluation import METRIC_KEYS, collides, path_ok
+from pipeline.parallel import run_in_subprocess
+from pipeline.mcap_export import write_evaluation_mcap
+
+
+def test_planted_colliding_path_is_detected_and_repaired():
+    env = parse_env(copy.deepcopy(TINY_2D))
+    # straight through the central block, with a vertex inside it
+    planted = np.array([[-0.8, 0.8], [-0.2, -0.2], [0.8, -0.8]])
+    clean = np.array([[-0.8, 0.8], [-0.2, 0.4], [0.3, 0.35], [0.6, 0.0], [0.8, -0.8]])
+    assert collides(np.stack([planted[[0, 2]], planted[[0, 2]]]), env).all()
+    assert collides(planted[None], env)[0] and not collides(clean[None], env)[0]
+    job = {"op": "repair", "env": env.canonical_json(), "seed": 5,
+           "planner": {"planner": "RRT", "max_checks": 20000, "time_limit": 10.0},
+           "steps": ["reduce_vertices", "partial_shortcut"],
+           "items": [(0, planted.tolist(), []), (1, clean.tolist(), [])], "chunk": "t"}
+    (pid0, fixed, how0), (pid1, same, how1) = run_in_subprocess(job)
+    fixed = np.asarray(fixed)
+    assert how0 == "segments" and path_ok(fixed, env)
+    assert np.allclose(fixed[0], planted[0]) and np.allclose(fixed[-1], planted[-1])
+    assert how1 == "none" and np.allclose(same, clean)
+
+
+def test_repair_falls_back_to_the_rrt_path_when_a_segment_cannot_be_planned():
+    env = parse_env(copy.deepcopy(TINY_2D))
+    planted = np.array([[-0.8, 0.8], [-0.2, -0.2], [0.8, -0.8]])
+    fallback = [[-0.8, 0.8], [-0.2, 0.4], [0.3, 0.35], [0.6, 0.0], [0.8, -0.8]]
+    job = {"op": "repair", "env": env.canonical_json(), "seed": 5,
+           "planner": {"planner": "RRT", "max_checks": 10, "time_limit": 10.0},  # hopeless budget
+           "steps": [], "items": [(0, planted.tolist(), fallback)], "chunk": "t"}
+    [(_, path, how)] = run_in_subprocess(job)
+    assert how == "fallback" and np.allclose(path, fallback)
+
+
+def _read_mcap(path):
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        return list(reader.iter_messages())
+
+
+def test_mcap_messages_validate_against_their_schema(tmp_path):
+    env = parse_env(copy.deepcopy(TINY_2D))
+    rows = [{"pair_id": i, "recalled": np.array([[-0.8, 0.8], [0.3, 0.4], [0.8, -0.8]]),
+             "collided": i == 1, "repaired": np.array([[-0.8, 0.8], [0.8, -0.8]]),
+             "rrt": np.array([[-0.8, 0.8], [0.35, 0.45], [0.8, -0.8]])} for i in range(3)]
+    target = tmp_path / "eval.mcap"
+    write_evaluation_mcap(target, env, rows)
+    messages = _read_mcap(target)
+    assert len(messages) == 4
+    topics = [ch.topic for _, ch, _ in messages]
+    assert topics == ["/environment", "/paths", "/paths", "/paths"]
+    for schema, channel, message in messages:
+        assert schema.name == "foxglove.SceneUpdate" and schema.encoding == "jsonschema"
+        assert channel.message_encoding == "json"
+        doc = json.loads(message.data)
+        jsonschema.validate(doc, json.loads(schema.data))
+    env_msg = json.loads(messages[0][2].data)
+    assert len(env_msg["entities"][0]["cubes"]) == 2 + 2  # two boxes + two regions
+    assert len(env_msg["entities"][0]["spheres"]) == 1
+    # the schema itself rejects a malformed message
+    bad = json.loads(messages[1][2].data)
+    bad["entities"][0]["lines"][0]["points"][0] = {"x": "one"}
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(bad, json.loads(messages[1][0].data))
+    write_evaluation_mcap(tmp_path / "again.mcap", env, rows)
+    assert (tmp_path / "again.mcap").read_bytes() == target.read_bytes()
+
+
+@pytest.mark.parametrize("fixture", ["ws2d", "ws3d"])
+def test_run_all_end_to_end(request, fixture):
+    ws = request.getfixturevalue(fixture)
+    proc = ws.cli("run", "all", check=True)
+    for stage in ("sample", "plan", "filter", "smooth", "midpoints", "train", "evaluate"):
+        assert f"Running stage '{stage}'" in proc.stdout
+    metrics = json.loads(ws.file(paths.EVAL_METRICS).read_text())
+    assert list(metrics)[:0] == [] and set(METRIC_KEYS) <= set(metrics)
+    assert metrics["n_test"] == 8
+    assert 0 <= metrics["collision_free_rate"] <= metrics["collision_free_rate_repaired"] <= 1
+    assert metrics["collision_free_rate_repaired"] == 1.0  # RRT solved every test pair here
+    assert metrics["rrt_solved_rate"] == 1.0
+    assert metrics["recall_us_per_path"] > 0 and metrics["speedup_vs_rrt"] > 1
+    for png in ("paths.png", "midpoints.png", "learning_curves.png"):
+        data = ws.file(f"{paths.PLOTS}/{png}").read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    card = json.loads(ws.file(paths.MODEL_CARD).read_text())
+    assert card["networks"] == 3 and card["split"]["n_test"] == 8
+    curves = pl.read_parquet(ws.file(paths.LEARNING_CURVES))
+    assert curves.height == 15 * 3
+    table = pl.read_parquet(ws.file(paths.EVAL_TABLE))
+    assert table.height == 8
+    for _schema, _ch, msg in _read_mcap(ws.file(paths.EVAL_MCAP)):
+        jsonschema.validate(json.loads(msg.data), json.loads(_schema.data))
+    # the recall command on the trained model
+    env = json.loads(ws.file(paths.MODEL_CARD).read_text())["environment"]
+    s = ",".join(str(v) for v in env["start_region"]["low"])
+    g = ",".join(str(v) for v in env["goal_region"]["high"])
+    out = ws.cli("recall", "--start", s, "--goal", g, "--json", check=True).stdout
+    path = json.loads(out)["path"]
+    assert len(path) == 5 and len(path[0]) == len(env["start_region"]["low"])
+
+
+def test_training_is_reproducible_through_the_cli(ws2d):
+    ws2d.cli("run", "train", check=True)
+    first = ws2d.file(paths.MODEL_WEIGHTS).read_bytes()
+    card = ws2d.file(paths.MODEL_CARD).read_bytes()
+    ws2d.cli("run", "train", "--single", check=True)
+    assert ws2d.file(paths.MODEL_WEIGHTS).read_bytes() == first
+    assert ws2d.file(paths.MODEL_CARD).read_bytes() == card
+
+
+def test_recall_rejects_points_outside_or_in_obstacles(ws2d):
+    ws2d.cli("run", "train", check=True)
+    out = ws2d.cli("recall", "--start", "-3,0.8", "--goal", "0.8,-0.8")
+    assert out.returncode == 2 and "outside the bounds" in out.stderr and "Traceback" not in out.stderr
+    out = ws2d.cli("recall", "--start", "-0.2,-0.2", "--goal", "0.8,-0.8")
+    assert out.returncode == 2 and "inside an obstacle" in out.stderr
+    out = ws2d.cli("recall", "--start", "a,b", "--goal", "0.8,-0.8")
+    assert out.returncode == 2 and "comma-separated numbers" in out.stderr
+    out = ws2d.cli("recall", "--start", "-0.8,0.8,0", "--goal", "0.8,-0.8")
+    assert out.returncode == 2 and "expected 2 coordinates" in out.stderr

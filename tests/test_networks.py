@@ -1,0 +1,144 @@
+"""Training and recall: gradients, determinism, the split, and the hierarchical order."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.nets import BatchedMLP, TrainConfig, forward_numpy, train_batched
+from pipeline.recall import Model, level_plan
+from pipeline.training import split_pairs
+
+
+def test_hand_written_gradients_match_autograd():
+    gen = torch.Generator().manual_seed(0)
+    model = BatchedMLP(3, 4, 2, hidden_layers=3, hidden_units=7, generator=gen)
+    x = torch.randn(3, 11, 4, generator=gen)
+    y = torch.randn(3, 11, 2, generator=gen)
+    params = [p.clone().requires_grad_(True) for p in model.params]
+    h = x
+    for i in range(model.n_layers):
+        h = torch.baddbmm(params[2 * i + 1], h, params[2 * i])
+        if i < model.n_layers - 1:
+            h = torch.relu(h)
+    loss = ((h - y) ** 2).mean(dim=(1, 2)).sum()
+    loss.backward()
+    pred, acts = model.forward(x, keep=True)
+    model.backward(acts, (pred - y) * (2.0 / (11 * 2)))
+    for p, g in zip(params, model.grads):
+        assert torch.allclose(p.grad, g, atol=1e-6)
+
+
+def _toy(k=3, n=120, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, (k, n, 4)).astype(np.float32)
+    y = np.stack([(x[j, :, :2] + x[j, :, 2:]) / 2 + 0.1 * np.sin(3 * x[j, :, :2]) for j in range(k)])
+    return x, y.astype(np.float32)
+
+
+def test_training_is_deterministic_and_learns():
+    x, y = _toy()
+    cfg = TrainConfig(hidden_layers=2, hidden_units=16, batch_size=20, lr=3e-3, max_epochs=40, seed=5)
+    m1, c1, _ = train_batched(x[:, :100], y[:, :100], x[:, 100:], y[:, 100:], cfg)
+    m2, c2, _ = train_batched(x[:, :100], y[:, :100], x[:, 100:], y[:, 100:], cfg)
+    assert torch.equal(m1.flat, m2.flat)
+    assert c1 == c2
+    assert np.mean(c1["val"][-1]) < 0.2 * np.mean(c1["val"][0])
+    cfg.seed = 6
+    m3, _, _ = train_batched(x[:, :100], y[:, :100], x[:, 100:], y[:, 100:], cfg)
+    assert not torch.equal(m1.flat, m3.flat)
+
+
+def test_networks_trained_together_do_not_interact():
+    """K networks trained as one batched model are K independent trainings: changing the
+    data of one network leaves every other network's weights bit-identical."""
+    x, y = _toy(k=3)
+    cfg = TrainConfig(hidden_layers=2, hidden_units=8, batch_size=30, lr=1e-2, max_epochs=5, seed=9)
+    a, _, _ = train_batched(x, y, None, None, cfg)
+    y2 = y.copy()
+    y2[1] = -y2[1] + 0.3
+    b, _, _ = train_batched(x, y2, None, None, cfg)
+    for pa_, pb in zip(a.params, b.params):
+        assert torch.equal(pa_[0], pb[0]) and torch.equal(pa_[2], pb[2])
+        assert not torch.equal(pa_[1], pb[1])
+
+
+def test_each_network_keeps_its_best_validation_epoch():
+    x, y = _toy()
+    cfg = TrainConfig(hidden_layers=2, hidden_units=16, batch_size=20, lr=3e-2, max_epochs=200,
+                      patience=5, seed=1)
+    model, curves, info = train_batched(x[:, :100], y[:, :100], x[:, 100:], y[:, 100:], cfg)
+    val = np.asarray(curves["val"])
+    assert info["best_epochs"] == (np.argmin(val, axis=0) + 1).tolist()
+    assert info["epochs_run"] < 200  # patience stopped it
+    pred = forward_numpy(model.numpy_layers(), x[:, 100:])
+    per_net = np.mean((pred - y[:, 100:]) ** 2, axis=(1, 2))
+    assert np.allclose(per_net, val.min(axis=0), rtol=1e-4)
+
+
+def test_split_is_deterministic_disjoint_and_complete():
+    ids = np.arange(0, 300, 3)
+    tr, va, te = split_pairs(ids, 10, 0.1, seed=4)
+    assert len(te) == 10 and len(va) == 9 and len(tr) == 81
+    assert not (set(tr) & set(te)) and not (set(va) & set(te)) and not (set(tr) & set(va))
+    assert set(tr) | set(va) | set(te) == set(ids)
+    again = split_pairs(ids[::-1], 10, 0.1, seed=4)
+    assert all(np.array_equal(a, b) for a, b in zip((tr, va, te), again))
+    assert not np.array_equal(split_pairs(ids, 10, 0.1, seed=5)[2], te)
+
+
+def _random_model(depth, dim, seed=0):
+    rng = np.random.default_rng(seed)
+    k = 2**depth - 1
+    sizes = [2 * dim, 9, 9, dim]
+    layers = [(rng.normal(0, 0.6, (k, a, b)).astype(np.float32), rng.normal(0, 0.2, (k, b)).astype(np.float32))
+              for a, b in zip(sizes, sizes[1:])]
+    low = np.full(dim, -2.0)
+    high = np.full(dim, 3.0)
+    return Model(depth, dim, low, high, layers, card={})
+
+
+def _reference_recall(model, s, g):
+    """The paper's procedure written out: N1(s, g) -> a, N2(s, a) -> b1, N3(a, g) -> b2, ..."""
+    c, h = (model.low + model.high) / 2, (model.high - model.low) / 2
+    m = 2**model.depth
+    pts = {0: (s - c) / h, m: (g - c) / h}
+
+    def net(k, a, b):
+        x = np.concatenate([a, b])[None, None, :]
+        one = [(w[k - 1:k], b_[k - 1:k]) for w, b_ in model.layers]
+        return forward_numpy(one, x)[0, 0]
+
+    def fill(k, lo, hi):
+        if hi - lo < 2:
+            return
+        mid = (lo + hi) // 2
+        pts[mid] = net(k, pts[lo], pts[hi])
+        fill(2 * k, lo, mid)
+        fill(2 * k + 1, mid, hi)
+
+    fill(1, 0, m)
+    return np.stack([pts[i] for i in range(m + 1)]) * h + c
+
+
+@pytest.mark.parametrize("depth, dim", [(1, 2), (2, 2), (3, 2), (2, 3), (4, 3)])
+def test_recall_shape_and_hierarchical_order(depth, dim):
+    model = _random_model(depth, dim)
+    rng = np.random.default_rng(1)
+    s = rng.uniform(-2, 3, (37, dim))
+    g = rng.uniform(-2, 3, (37, dim))
+    batch = model.recall(s, g, chunk=8)
+    assert batch.shape == (37, 2**depth + 1, dim)
+    for i in range(37):
+        ref = _reference_recall(model, s[i], g[i])
+        assert np.allclose(batch[i], ref, atol=1e-4)
+        assert np.allclose(model.recall_one(s[i], g[i]), ref, atol=1e-4)
+    assert np.allclose(batch[:, 0], s, atol=1e-5) and np.allclose(batch[:, -1], g, atol=1e-5)
+
+
+def test_level_plan_indices():
+    plan = level_plan(2)
+    assert [p[0].tolist() for p in plan] == [[1], [2, 3]]
+    assert [(p[1].tolist(), p[2].tolist(), p[3].tolist()) for p in plan] == [
+        ([0], [4], [2]), ([0, 2], [2, 4], [1, 3])]
