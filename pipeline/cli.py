@@ -115,5 +115,14 @@ def recall(model_dir, start, goal, as_json):
             click.echo(" ".join(f"{v:.6f}" for v in p))
 
 
+@main.command()
+@click.argument("name")
+def preset(name):
+    """Replace params.yaml by the preset NAME (presets/NAME.yaml), keeping its `env:` line."""
+    from .presets import apply_preset
+
+    click.echo(apply_preset(name, Path(".")))
+
+
 if __name__ == "__main__":
     main()
