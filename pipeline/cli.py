@@ -46,15 +46,32 @@ def main(ctx, verbose):
 @click.argument("target", default="all")
 @click.option("--downstream", is_flag=True, help="Also run every stage that depends on TARGET.")
 @click.option("--single", is_flag=True, help="Run TARGET alone, not its upstream stages.")
+@click.option("--force", is_flag=True, help="Run even stages that are up to date.")
 @click.option("--dry", is_flag=True, help="Print what would run, run nothing.")
 @click.pass_context
-def run(ctx, target, downstream, single, dry):
-    """Run the pipeline: 'all' (default) or one STAGE of dvc.yaml with its upstream stages."""
+def run(ctx, target, downstream, single, force, dry):
+    """Run what is stale: 'all' (default) or one STAGE of dvc.yaml with its upstream stages."""
     from . import dag as dagmod, runner
 
     d = dagmod.load_dag(Path("."))
-    runner.run(d, target, downstream=downstream, single=single, dry=dry,
+    runner.run(d, target, downstream=downstream, single=single, force=force, dry=dry,
                verbose=ctx.obj["verbose"], echo=click.echo)
+
+
+@main.command()
+def status():
+    """Say, per stage, why it is stale, or that everything is up to date."""
+    from . import dag as dagmod, runner
+
+    d = dagmod.load_dag(Path("."))
+    stale = [s for s in runner.status(d) if s.stale]
+    if not stale:
+        click.echo("Data and pipelines are up to date.")
+        return
+    for s in stale:
+        click.echo(f"{s.name}:")
+        for r in s.reasons:
+            click.echo(f"    {r}")
 
 
 @main.command()
@@ -113,6 +130,41 @@ def recall(model_dir, start, goal, as_json):
     else:
         for p in path:
             click.echo(" ".join(f"{v:.6f}" for v in p))
+
+
+@main.command()
+@click.argument("a", required=False)
+@click.argument("b", required=False)
+def diff(a, b):
+    """Compare two versions (workspace, run:N, a git revision) or two Parquet files.
+
+    With no argument: the run before the latest against the workspace; with one:
+    that version against the workspace.
+    """
+    from . import dag as dagmod
+    from .diff import default_pair, diff_files, diff_versions
+
+    if a and b and a.endswith(".parquet") and b.endswith(".parquet"):
+        click.echo(diff_files(Path(a), Path(b)))
+        return
+    d = dagmod.load_dag(Path("."))
+    if a is None:
+        a, b = default_pair(d)
+    click.echo(diff_versions(d, a, b or "workspace"))
+
+
+@main.command(name="import")
+@click.argument("file", type=click.Path(dir_okay=False))
+def import_(file):
+    """Take a shared Parquet dataset as the output of the stage that made it."""
+    from . import dag as dagmod
+    from .env import load_env
+    from .imports import import_dataset
+    from .params import load_params
+
+    d = dagmod.load_dag(Path("."))
+    env = load_env(load_params().env)
+    click.echo(import_dataset(d, Path(file), env))
 
 
 @main.command()

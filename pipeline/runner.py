@@ -1,13 +1,19 @@
-"""Execute the stages of dvc.yaml.
+"""Execute the stages of dvc.yaml: skip what is up to date, restore what the
+run-cache has seen, run the rest, and record each finished stage in dvc.lock.
 
 Planning (which stages, in which order) lives in :mod:`pipeline.dag`; this
-module runs them: each stage's ``cmd`` in a shell at the project root, as DVC
-does, with ``python`` resolving to this interpreter.  The first failure stops
-the run and skips everything after it.
+module owns execution: the workspace lock, force, the skipping of everything
+downstream of a failed stage, and the cache.  Each stage's ``cmd`` runs in a
+shell at the project root, as DVC runs it, with ``python`` resolving to this
+interpreter.  A stage's lock entry is written only after it succeeds, so a
+killed or failed stage stays stale and reruns next time.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import json
 import os
 import signal
 import subprocess
@@ -16,34 +22,68 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .dag import Dag, plan_order
-from .errors import StageFailed
+from .cache import Cache
+from .dag import Dag, plan_order, topo_order
+from .errors import RunLocked, StageFailed
+from .hashing import STATE_DIR, Hasher
+from .imports import drop_imports, superseded, valid_imports
+from .lockfile import current_entry, info_of, lock_text, read_lock, stage_status, write_lock
+
+RUN_LOCK = f"{STATE_DIR}/run.lock"
+HISTORY = f"{STATE_DIR}/history"
 
 
 @dataclass
 class StageResult:
     name: str
-    status: str  # ran | skipped | failed | dry
+    status: str  # ran | restored | skipped | failed | blocked | dry
     seconds: float = 0.0
     detail: str = ""
 
 
-def _stage_env() -> dict:
+@contextlib.contextmanager
+def workspace_lock(root: Path):
+    """Hold an exclusive lock on the workspace for the whole run.
+
+    The lock is an ``flock`` on ``.pipeline/run.lock``: the kernel releases it
+    when its process dies, so a run killed with SIGKILL never leaves a lock that
+    blocks the next one; the pid in the file only serves the message.
+    """
+    path = Path(root) / RUN_LOCK
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fh = open(path, "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        holder = fh.read().strip() or "unknown"
+        fh.close()
+        raise RunLocked(f"another `pipeline run` ({holder}) is running in this workspace; wait "
+                        f"for it to finish (outputs are never written by two runs at once)") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"pid {os.getpid()}, started {time.strftime('%Y-%m-%d %H:%M:%S')}")
+    fh.flush()
+    try:
+        yield
+    finally:
+        fcntl.flock(fh, fcntl.LOCK_UN)
+        fh.close()
+
+
+def _stage_env(verbose: bool) -> dict:
     env = dict(os.environ)
-    bindir = str(Path(sys.executable).parent)
-    env["PATH"] = bindir + os.pathsep + env.get("PATH", "")
-    env["PYTHONPATH"] = str(Path.cwd()) + os.pathsep + env.get("PYTHONPATH", "")
+    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    if verbose:
+        env["PIPELINE_VERBOSE"] = "1"
     return env
 
 
 def run_stage_cmd(dag: Dag, name: str, verbose: bool = False) -> float:
     """Run one stage's command; raise StageFailed on a non-zero exit."""
     st = dag.stages[name]
-    env = _stage_env()
-    if verbose:
-        env["PIPELINE_VERBOSE"] = "1"
     t0 = time.monotonic()
-    proc = subprocess.Popen(st.cmd, shell=True, cwd=dag.root, env=env)
+    proc = subprocess.Popen(st.cmd, shell=True, cwd=dag.root, env=_stage_env(verbose))
     try:
         rc = proc.wait()
     except KeyboardInterrupt:
@@ -55,29 +95,130 @@ def run_stage_cmd(dag: Dag, name: str, verbose: bool = False) -> float:
         raise
     if rc != 0:
         how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
-        raise StageFailed(f"stage '{name}' failed ({how}); its outputs were not updated. "
-                          f"Fix the problem above and rerun `pipeline run {name}`.")
+        raise StageFailed(f"stage '{name}' failed ({how}); its outputs were not recorded in "
+                          f"dvc.lock. Fix the problem above and rerun `pipeline run {name}`.")
     return time.monotonic() - t0
 
 
-def run(dag: Dag, target: str | None = "all", *, downstream=False, single=False, dry=False,
-        verbose=False, echo=print) -> list[StageResult]:
-    names = plan_order(dag, target, downstream=downstream, single=single)
-    results: list[StageResult] = []
-    for i, name in enumerate(names):
-        if dry:
-            echo(f"would run stage '{name}': {dag.stages[name].cmd}")
-            results.append(StageResult(name, "dry"))
-            continue
-        echo(f"Running stage '{name}': {dag.stages[name].cmd}")
-        try:
-            secs = run_stage_cmd(dag, name, verbose)
-        except StageFailed as exc:
-            results.append(StageResult(name, "failed", detail=str(exc)))
-            for rest in names[i + 1:]:
-                echo(f"Skipped stage '{rest}': an upstream stage failed")
-                results.append(StageResult(rest, "skipped", detail="upstream failed"))
-            raise
-        echo(f"Stage '{name}' done in {secs:.1f} s")
-        results.append(StageResult(name, "ran", secs))
-    return results
+class Runner:
+    def __init__(self, dag: Dag, echo=print, verbose: bool = False):
+        self.dag = dag
+        self.root = Path(dag.root)
+        self.echo = echo
+        self.verbose = verbose
+        self.hasher = Hasher(self.root)
+        self.cache = Cache(self.root)
+        self.lock = read_lock(self.root)
+
+    def _record(self, name: str) -> dict:
+        """Hash the stage's outputs, cache them, and write its lock entry."""
+        stage = self.dag.stages[name]
+        entry = current_entry(self.dag, stage, self.hasher)
+        for out in entry["outs"]:
+            if "md5" not in out:
+                raise StageFailed(f"stage '{name}' finished but did not write its output "
+                                  f"'{out['path']}'; the stage is left stale")
+            info = info_of(out)
+            entries = self.hasher.entries(out["path"]) if info.is_dir else None
+            self.cache.store(out["path"], info, entries)
+        self.cache.save_run(entry)
+        self.lock[name] = entry
+        write_lock(self.root, self.lock, topo_order(self.dag))
+        self.hasher.save()
+        return entry
+
+    def _try_restore(self, name: str) -> bool:
+        stage = self.dag.stages[name]
+        probe = current_entry(self.dag, stage, self.hasher, with_outs=False)
+        if any("md5" not in d for d in probe.get("deps", [])):
+            return False
+        outs = self.cache.lookup_run(probe)
+        if outs is None:
+            return False
+        for out in outs:
+            self.cache.restore(out["path"], info_of(out))
+        self._record(name)
+        return True
+
+    def run(self, target="all", *, downstream=False, single=False, force=False, dry=False):
+        names = plan_order(self.dag, target, downstream=downstream, single=single)
+        results: list[StageResult] = []
+        with workspace_lock(self.root) if not dry else contextlib.nullcontext():
+            if force and not dry:
+                for stage in drop_imports(self.root, names):
+                    self.echo(f"Dropped the imported dataset of stage '{stage}' (--force)")
+            imported, skip = self.imports(names)
+            for i, name in enumerate(names):
+                if name in skip:
+                    self.echo(f"Stage '{name}' skipped: not needed, an imported dataset downstream replaces its work")
+                    results.append(StageResult(name, "skipped", detail="superseded by import"))
+                    continue
+                if name in imported:
+                    self.echo(f"Stage '{name}' uses the imported {imported[name]['source']}")
+                    results.append(StageResult(name, "skipped", detail="imported"))
+                    continue
+                status = stage_status(self.dag, self.dag.stages[name], self.lock.get(name), self.hasher)
+                if not status.stale and not force:
+                    self.echo(f"Stage '{name}' is up to date, skipping")
+                    results.append(StageResult(name, "skipped"))
+                    continue
+                why = "; ".join(status.reasons[:3]) if status.stale else "forced"
+                if dry:
+                    self.echo(f"would run stage '{name}' ({why}): {self.dag.stages[name].cmd}")
+                    results.append(StageResult(name, "dry", detail=why))
+                    continue
+                if not force and self._try_restore(name):
+                    self.echo(f"Stage '{name}' restored from the run-cache ({why})")
+                    results.append(StageResult(name, "restored"))
+                    continue
+                self.echo(f"Running stage '{name}' ({why}): {self.dag.stages[name].cmd}")
+                try:
+                    secs = run_stage_cmd(self.dag, name, self.verbose)
+                    self._record(name)
+                except StageFailed as exc:
+                    results.append(StageResult(name, "failed", detail=str(exc)))
+                    for rest in names[i + 1:]:
+                        self.echo(f"Skipped stage '{rest}': an upstream stage failed")
+                        results.append(StageResult(rest, "blocked"))
+                    self.hasher.save()
+                    raise
+                self.echo(f"Stage '{name}' done in {secs:.1f} s")
+                results.append(StageResult(name, "ran", secs))
+            if not dry and any(r.status in ("ran", "restored") for r in results):
+                self._save_history()
+        self.hasher.save()
+        return results
+
+    def imports(self, names: list[str]) -> tuple[dict, set]:
+        """Valid imports, and the stages of ``names`` they make unnecessary."""
+        imported = {k: v for k, v in valid_imports(self.dag, self.hasher).items() if k in names}
+        if not imported:
+            return {}, set()
+        sinks = [n for n in names if not any(d in names for d in self.dag.downstream(n))]
+        return imported, superseded(self.dag, names, imported, sinks)
+
+    def _save_history(self) -> None:
+        """Keep a copy of dvc.lock per run, for `pipeline diff run:N`."""
+        hist = self.root / HISTORY
+        hist.mkdir(parents=True, exist_ok=True)
+        n = len(list(hist.glob("*.lock")))
+        meta = {"time": time.strftime("%Y-%m-%d %H:%M:%S")}
+        (hist / f"{n + 1:05d}.lock").write_text(f"# {json.dumps(meta)}\n"
+                                                 + lock_text(self.lock, topo_order(self.dag)))
+
+
+def run(dag: Dag, target="all", *, downstream=False, single=False, force=False, dry=False,
+        verbose=False, echo=print):
+    return Runner(dag, echo, verbose).run(target, downstream=downstream, single=single,
+                                          force=force, dry=dry)
+
+
+def status(dag: Dag) -> list:
+    """Per stage, why it is stale; imported stages and those they supersede are not."""
+    runner = Runner(dag, echo=lambda *_: None)
+    names = topo_order(dag)
+    imported, skip = runner.imports(names)
+    out = [stage_status(dag, dag.stages[n], runner.lock.get(n), runner.hasher)
+           for n in names if n not in imported and n not in skip]
+    runner.hasher.save()
+    return out

@@ -1,0 +1,238 @@
+"""`pipeline diff`: what changed between two versions of the pipeline, or two datasets.
+
+A version is one of:
+
+* ``workspace``: the files as they are now (hashed, so unrun edits show);
+* ``run:N``: the dvc.lock recorded after the N-th run (``run:-1`` the latest,
+  ``run:-2`` the one before); every `pipeline run` that ran or restored a
+  stage records one under ``.pipeline/history/``;
+* any git revision (``HEAD``, ``HEAD~1``, a tag): that commit's dvc.lock.
+
+Old artefacts are read from the content-addressed cache by their hash, so a
+diff needs no checkout.  For Parquet datasets the diff is about the data: rows,
+schema, distribution of path lengths and midpoints, pairs added or dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import yaml
+
+from .cache import Cache
+from .dag import PARAMS_FILE, Dag, topo_order
+from .errors import ArtifactError, PipelineError
+from .hashing import Hasher
+from .lockfile import current_entry, read_lock
+from .runner import HISTORY
+
+
+class Version:
+    def __init__(self, label: str, stages: dict):
+        self.label = label
+        self.stages = stages  # lock-style entries per stage
+
+    def outs(self) -> dict:
+        return {o["path"]: o for st in self.stages.values() for o in st.get("outs", []) if "md5" in o}
+
+    def params(self) -> dict:
+        out = {}
+        for st in self.stages.values():
+            out.update(_flatten((st.get("params") or {}).get(PARAMS_FILE, {})))
+        return out
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _history(root: Path) -> list[Path]:
+    return sorted((root / HISTORY).glob("*.lock"))
+
+
+def resolve(spec: str, dag: Dag) -> Version:
+    root = Path(dag.root)
+    if spec == "workspace":
+        hasher = Hasher(root)
+        stages = {n: current_entry(dag, dag.stages[n], hasher) for n in topo_order(dag)}
+        hasher.save()
+        return Version("workspace", stages)
+    if spec.startswith("run:"):
+        runs = _history(root)
+        try:
+            n = int(spec[4:])
+            path = runs[n] if n < 0 else runs[n - 1]
+        except (ValueError, IndexError):
+            raise PipelineError(f"no recorded run '{spec}': {len(runs)} runs are recorded; use "
+                                f"run:1..run:{len(runs)} or run:-1 (the latest)") from None
+        doc = yaml.safe_load(path.read_text())
+        return Version(spec, doc.get("stages") or {})
+    try:
+        text = subprocess.run(["git", "show", f"{spec}:dvc.lock"], cwd=root, capture_output=True,
+                              text=True, check=True).stdout
+    except (subprocess.CalledProcessError, FileNotFoundError):
+        raise PipelineError(f"'{spec}' is neither 'workspace', 'run:N', nor a git revision with a "
+                            f"committed dvc.lock") from None
+    return Version(spec, (yaml.safe_load(text) or {}).get("stages") or {})
+
+
+def default_pair(dag: Dag) -> tuple[str, str]:
+    runs = _history(Path(dag.root))
+    if len(runs) >= 2:
+        return "run:-2", "workspace"
+    if runs:
+        return "run:-1", "workspace"
+    raise PipelineError("nothing to compare yet: run the pipeline first, or name two versions "
+                        "(`pipeline diff run:1 workspace`, `pipeline diff HEAD workspace`)")
+
+
+# ---------------------------------------------------------------------------
+
+
+def _open_version_file(cache: Cache, root: Path, entry: dict, label: str) -> bytes:
+    obj = cache.object_path(entry["md5"])
+    if obj.is_file():
+        return obj.read_bytes()
+    if label == "workspace":
+        return (root / entry["path"]).read_bytes()
+    raise ArtifactError(f"{entry['path']} of {label} (md5 {entry['md5']}) is not in the cache "
+                        f"(.pipeline/cache); it was made elsewhere")
+
+
+def diff_versions(dag: Dag, a: str, b: str) -> str:
+    root = Path(dag.root)
+    va, vb = resolve(a, dag), resolve(b, dag)
+    cache = Cache(root)
+    lines = [f"diff {va.label} -> {vb.label}"]
+    pa_, pb = va.params(), vb.params()
+    changed_params = [k for k in sorted(set(pa_) | set(pb)) if pa_.get(k) != pb.get(k)]
+    lines.append("params:" if changed_params else "params: unchanged")
+    for k in changed_params:
+        lines.append(f"    {k}: {pa_.get(k, '(absent)')} -> {pb.get(k, '(absent)')}")
+    oa, ob = va.outs(), vb.outs()
+    changed = [p for p in sorted(set(oa) | set(ob)) if oa.get(p, {}).get("md5") != ob.get(p, {}).get("md5")]
+    lines.append("artefacts:" if changed else "artefacts: unchanged")
+    for path in changed:
+        if path not in oa:
+            lines.append(f"    added     {path}")
+            continue
+        if path not in ob:
+            lines.append(f"    removed   {path}")
+            continue
+        lines.append(f"    modified  {path}")
+        try:
+            if path.endswith(".parquet"):
+                old = _open_version_file(cache, root, oa[path], va.label)
+                new = _open_version_file(cache, root, ob[path], vb.label)
+                lines += ["        " + x for x in data_diff(old, new).splitlines()]
+            elif path.endswith(".json") and path.startswith("metrics"):
+                old = json.loads(_open_version_file(cache, root, oa[path], va.label))
+                new = json.loads(_open_version_file(cache, root, ob[path], vb.label))
+                lines += ["        " + x for x in metrics_diff(old, new).splitlines()]
+        except ArtifactError as exc:
+            lines.append(f"        (no data diff: {exc})")
+    return "\n".join(lines)
+
+
+def metrics_diff(old: dict, new: dict) -> str:
+    out = [f"{'metric':32s} {'old':>14s} {'new':>14s} {'delta':>12s}"]
+    for k in sorted(set(old) | set(new)):
+        o, n = old.get(k), new.get(k)
+        if isinstance(o, (int, float)) and isinstance(n, (int, float)) and not isinstance(o, bool):
+            out.append(f"{k:32s} {o:14.6g} {n:14.6g} {n - o:+12.4g}")
+        elif o != n:
+            out.append(f"{k:32s} {str(o):>14s} {str(n):>14s}")
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------
+# data diff of two Parquet datasets
+
+
+def _read(data):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        src = pa.BufferReader(data) if isinstance(data, bytes) else str(data)
+        return pq.read_table(src)
+    except (pa.ArrowException, OSError) as exc:
+        raise ArtifactError(f"cannot read a Parquet file to diff ({exc})") from None
+
+
+def _lengths(table):
+    import numpy as np
+
+    from .artifacts import column_paths
+    from .geometry import path_length
+
+    if "length" in table.column_names:
+        return table.column("length").to_numpy()
+    for name in ("states", "recalled"):
+        if name in table.column_names:
+            return np.array([path_length(p) for p in column_paths(table, name)])
+    return None
+
+
+def data_diff(old, new) -> str:
+    """Rows, schema, length and midpoint distributions, and pairs added or dropped."""
+    import numpy as np
+
+    from .artifacts import column_points, decode_metadata
+
+    ta, tb = _read(old), _read(new)
+    out = [f"rows: {ta.num_rows} -> {tb.num_rows} ({tb.num_rows - ta.num_rows:+d})"]
+    fa = {f.name: str(f.type) for f in ta.schema}
+    fb = {f.name: str(f.type) for f in tb.schema}
+    for name in sorted(set(fa) | set(fb)):
+        if name not in fa:
+            out.append(f"schema: column added {name}: {fb[name]}")
+        elif name not in fb:
+            out.append(f"schema: column removed {name}: {fa[name]}")
+        elif fa[name] != fb[name]:
+            out.append(f"schema: column {name}: {fa[name]} -> {fb[name]}")
+    ma, mb = decode_metadata(ta.schema.metadata), decode_metadata(tb.schema.metadata)
+    if ma.get("env_hash") != mb.get("env_hash"):
+        out.append(f"environment: {ma.get('env_name')} ({ma.get('env_hash')}) -> "
+                   f"{mb.get('env_name')} ({mb.get('env_hash')})")
+    if "pair_id" in fa and "pair_id" in fb:
+        ia = set(ta.column("pair_id").to_pylist())
+        ib = set(tb.column("pair_id").to_pylist())
+        added, dropped = sorted(ib - ia), sorted(ia - ib)
+        out.append(f"pairs: {len(ia)} -> {len(ib)}; added {len(added)}{_ids(added)}, "
+                   f"dropped {len(dropped)}{_ids(dropped)}")
+    la, lb = _lengths(ta), _lengths(tb)
+    if la is not None and lb is not None and len(la) and len(lb):
+        out.append("path length: mean {:.4f} -> {:.4f}, median {:.4f} -> {:.4f}, std {:.4f} -> {:.4f}"
+                   .format(la.mean(), lb.mean(), np.median(la), np.median(lb), la.std(), lb.std()))
+    if "target" in fa and "target" in fb and "network" in fa:
+        ya, yb = column_points(ta, "target"), column_points(tb, "target")
+        na, nb = ta.column("network").to_numpy(), tb.column("network").to_numpy()
+        for k in sorted(set(na.tolist()) & set(nb.tolist())):
+            ca, cb = ya[na == k].mean(axis=0), yb[nb == k].mean(axis=0)
+            sa, sb = ya[na == k].std(axis=0).mean(), yb[nb == k].std(axis=0).mean()
+            out.append(f"N{k} midpoints: mean {np.round(ca, 4).tolist()} -> {np.round(cb, 4).tolist()}"
+                       f" (moved {np.linalg.norm(cb - ca):.4f}), spread {sa:.4f} -> {sb:.4f}")
+    return "\n".join(out)
+
+
+def _ids(ids) -> str:
+    if not ids:
+        return ""
+    shown = ", ".join(map(str, ids[:8]))
+    return f" ({shown}{', ...' if len(ids) > 8 else ''})"
+
+
+def diff_files(a: Path, b: Path) -> str:
+    for p in (a, b):
+        if not p.is_file():
+            raise ArtifactError(f"{p}: not found")
+    return f"diff {a} -> {b}\n" + data_diff(a, b)

@@ -1,0 +1,120 @@
+"""File and directory hashes as DVC 3 computes them, with a hash cache.
+
+* A file's hash is the MD5 of its bytes.
+* A directory's hash is the MD5 of ``json.dumps(entries, sort_keys=True)``
+  where ``entries`` is ``[{"md5": ..., "relpath": "a/b"}, ...]`` sorted by
+  relpath (POSIX separators), with ``.dir`` appended; its size is the sum of
+  its files' sizes and ``nfiles`` their count.
+
+Hashes of unchanged files are not recomputed: ``.pipeline/hashes.json`` keeps
+(inode, mtime_ns, size) -> md5, as DVC's state database does.  This module
+imports nothing heavy, so ``pipeline status`` starts fast.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+STATE_DIR = ".pipeline"
+HASH_CACHE = ".pipeline/hashes.json"
+
+
+@dataclass(frozen=True)
+class HashInfo:
+    md5: str
+    size: int
+    nfiles: int | None = None  # directories only
+
+    @property
+    def is_dir(self) -> bool:
+        return self.md5.endswith(".dir")
+
+    def lock_entry(self, path: str) -> dict:
+        entry = {"path": path, "hash": "md5", "md5": self.md5, "size": self.size}
+        if self.nfiles is not None:
+            entry["nfiles"] = self.nfiles
+        return entry
+
+
+def md5_bytes(data: bytes) -> str:
+    return hashlib.md5(data).hexdigest()
+
+
+def _md5_file(path: Path) -> str:
+    h = hashlib.md5()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def dir_manifest(entries: list[dict]) -> str:
+    """The bytes DVC hashes for a directory (and what the cache stores as its manifest)."""
+    return json.dumps(sorted(entries, key=lambda e: e["relpath"]), sort_keys=True)
+
+
+class Hasher:
+    """Hashes files and directories under ``root``, remembering unchanged files."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self._path = self.root / HASH_CACHE
+        try:
+            self._cache = json.loads(self._path.read_text())
+        except (OSError, ValueError):
+            self._cache = {}
+        self._dirty = False
+        self.computed = 0  # how many files were actually read (tests and benchmarks look)
+
+    def file(self, rel: str) -> HashInfo | None:
+        p = self.root / rel
+        try:
+            st = p.stat()
+        except FileNotFoundError:
+            return None
+        key = str(Path(rel))
+        stamp = [st.st_ino, st.st_mtime_ns, st.st_size]
+        hit = self._cache.get(key)
+        if hit and hit[:3] == stamp:
+            return HashInfo(hit[3], st.st_size)
+        md5 = _md5_file(p)
+        self.computed += 1
+        self._cache[key] = stamp + [md5]
+        self._dirty = True
+        return HashInfo(md5, st.st_size)
+
+    def entries(self, rel: str) -> list[dict]:
+        """Per file of a directory: {md5, relpath, size}, sorted by relpath."""
+        base = self.root / rel
+        out = []
+        for dirpath, dirnames, filenames in os.walk(base):
+            dirnames.sort()
+            for name in sorted(filenames):
+                full = Path(dirpath) / name
+                relpath = full.relative_to(base).as_posix()
+                info = self.file(str(Path(rel) / relpath))
+                if info is not None:
+                    out.append({"md5": info.md5, "relpath": relpath, "size": info.size})
+        return sorted(out, key=lambda e: e["relpath"])
+
+    def path(self, rel: str) -> HashInfo | None:
+        p = self.root / rel
+        if p.is_dir():
+            entries = self.entries(rel)
+            manifest = dir_manifest([{"md5": e["md5"], "relpath": e["relpath"]} for e in entries])
+            return HashInfo(md5_bytes(manifest.encode()) + ".dir", sum(e["size"] for e in entries),
+                            len(entries))
+        return self.file(rel)
+
+    def save(self) -> None:
+        if not self._dirty:
+            return
+        self._path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self._path.with_name(f".hashes.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(self._cache))
+        os.replace(tmp, self._path)
+        self._dirty = False

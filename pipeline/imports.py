@@ -1,0 +1,101 @@
+"""`pipeline import FILE.parquet`: take a shared dataset as the output of the stage that made it.
+
+The file is checked (schema version, kind, the active environment), copied to
+the stage's output path, and recorded in ``.pipeline/imports.json`` with its
+hash.  While the workspace file still has that hash, the runner treats the
+stage as done and skips every stage upstream of it, so training and evaluation
+run from the import without planning again.  ``pipeline run --force`` on the
+stage, or on one upstream of it, drops the import and recomputes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+from .dag import Dag
+from .errors import ArtifactError
+from .hashing import STATE_DIR, Hasher
+
+IMPORTS = f"{STATE_DIR}/imports.json"
+
+
+def read_imports(root: Path) -> dict:
+    try:
+        return json.loads((Path(root) / IMPORTS).read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def write_imports(root: Path, doc: dict) -> None:
+    p = Path(root) / IMPORTS
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".imports.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True))
+    os.replace(tmp, p)
+
+
+def valid_imports(dag: Dag, hasher: Hasher) -> dict:
+    """Imports whose workspace file still has the imported hash: {stage: record}."""
+    out = {}
+    for stage, rec in read_imports(dag.root).items():
+        if stage not in dag.stages:
+            continue
+        info = hasher.path(rec["path"])
+        if info is not None and info.md5 == rec["md5"]:
+            out[stage] = rec
+    return out
+
+
+def drop_imports(root: Path, stages) -> list[str]:
+    doc = read_imports(root)
+    dropped = [s for s in stages if s in doc]
+    for s in dropped:
+        del doc[s]
+    if dropped:
+        write_imports(root, doc)
+    return dropped
+
+
+def import_dataset(dag: Dag, src: Path, env) -> str:
+    from . import artifacts as art
+
+    src = Path(src)
+    meta = art.read_metadata(src)
+    art.check_metadata(src, meta, None, env)
+    stage = meta.get("stage")
+    if stage not in dag.stages:
+        raise ArtifactError(f"{src}: made by stage '{stage}', which this pipeline does not have")
+    parquet_outs = [o for o in dag.stages[stage].outs if o.endswith(".parquet")]
+    if len(parquet_outs) != 1:
+        raise ArtifactError(f"{src}: stage '{stage}' has no single Parquet output to replace")
+    art.read_table(src, meta.get("kind"), env)  # the whole file must read, not just its footer
+    target = parquet_outs[0]
+    with art.atomic_path(Path(dag.root) / target) as tmp:
+        shutil.copyfile(src, tmp)
+    hasher = Hasher(Path(dag.root))
+    info = hasher.path(target)
+    hasher.save()
+    doc = read_imports(dag.root)
+    doc[stage] = {"path": target, "md5": info.md5, "source": str(src),
+                  "env_name": meta.get("env_name"), "kind": meta.get("kind")}
+    write_imports(dag.root, doc)
+    return (f"imported {src} as the output of stage '{stage}' ({target}); stages upstream of it "
+            f"will be skipped while it is unchanged")
+
+
+def superseded(dag: Dag, names: list[str], imported: dict, targets: list[str]) -> set[str]:
+    """Stages of ``names`` not needed: reached from ``targets`` only through imported stages."""
+    required: set[str] = set()
+    frontier = [t for t in targets if t in names]
+    while frontier:
+        n = frontier.pop()
+        if n in required:
+            continue
+        required.add(n)
+        if n in imported:
+            continue  # the import stands in for everything upstream of it
+        frontier.extend(u for u in dag.upstream(n) if u in names)
+    return {n for n in names if n not in required}

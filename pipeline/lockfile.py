@@ -1,0 +1,151 @@
+"""dvc.lock in DVC 3's format (schema '2.0'), and why a stage is stale.
+
+A stage's entry holds its ``cmd``, then ``deps``, ``params`` and ``outs``:
+deps and outs sorted by path, each ``{path, hash: md5, md5, size[, nfiles]}``;
+params by value, grouped under ``params.yaml``.  The file is written
+atomically and only ever for stages that finished.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .dag import PARAMS_FILE, Dag, Stage, lookup
+from .errors import DagError
+from .hashing import HashInfo, Hasher
+
+LOCK_FILE = "dvc.lock"
+SCHEMA = "2.0"
+
+
+def read_lock(root: Path) -> dict:
+    p = Path(root) / LOCK_FILE
+    if not p.is_file():
+        return {}
+    try:
+        doc = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise DagError(f"{p}: malformed YAML ({str(exc).splitlines()[0]}); delete it and rerun "
+                       f"`pipeline run all --force` to rebuild it") from None
+    if doc.get("schema") != SCHEMA or not isinstance(doc.get("stages", {}), dict):
+        raise DagError(f"{p}: not a DVC 3 lock file (schema {doc.get('schema')!r}); delete it and "
+                       f"rerun `pipeline run all`")
+    return doc.get("stages") or {}
+
+
+def lock_text(stages: dict, order: list[str]) -> str:
+    ordered = {name: stages[name] for name in order if name in stages}
+    return yaml.safe_dump({"schema": SCHEMA, "stages": ordered}, sort_keys=False,
+                          default_flow_style=False)
+
+
+def write_lock(root: Path, stages: dict, order: list[str]) -> None:
+    p = Path(root) / LOCK_FILE
+    tmp = p.with_name(f".dvc.lock.{os.getpid()}.tmp")
+    tmp.write_text(lock_text(stages, order))
+    with open(tmp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, p)
+
+
+def stage_params(dag: Dag, stage: Stage) -> dict:
+    """The current values of a stage's params, as dvc.lock stores them."""
+    vals = {k: lookup(dag.params_doc, k) for k in sorted(stage.params)}
+    return {PARAMS_FILE: vals} if vals else {}
+
+
+def current_entry(dag: Dag, stage: Stage, hasher: Hasher, with_outs: bool = True) -> dict:
+    """What the lock entry of ``stage`` would be now (deps/outs hashed from the workspace)."""
+    entry = {"cmd": stage.cmd}
+    deps = []
+    for d in sorted(stage.deps):
+        info = hasher.path(d)
+        deps.append(info.lock_entry(d) if info else {"path": d})
+    if deps:
+        entry["deps"] = deps
+    params = stage_params(dag, stage)
+    if params:
+        entry["params"] = params
+    if with_outs:
+        outs = []
+        for o in sorted(stage.outs):
+            info = hasher.path(o)
+            outs.append(info.lock_entry(o) if info else {"path": o})
+        entry["outs"] = outs
+    return entry
+
+
+@dataclass
+class StageStatus:
+    name: str
+    reasons: list[str] = field(default_factory=list)
+
+    @property
+    def stale(self) -> bool:
+        return bool(self.reasons)
+
+
+def _by_path(entries) -> dict:
+    return {e["path"]: e for e in entries or []}
+
+
+def _fmt(v) -> str:
+    return yaml.safe_dump(v, default_flow_style=True, width=10**6).strip().replace("\n...", "")
+
+
+def _param_changes(old: dict, new: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(old) | set(new)):
+        key = f"{prefix}{k}"
+        if k not in old:
+            out.append(f"param {key} added: {_fmt(new[k])}")
+        elif k not in new:
+            out.append(f"param {key} removed (was {_fmt(old[k])})")
+        elif isinstance(old[k], dict) and isinstance(new[k], dict):
+            out += _param_changes(old[k], new[k], key + ".")
+        elif old[k] != new[k]:
+            out.append(f"param {key} changed: {_fmt(old[k])} -> {_fmt(new[k])}")
+    return out
+
+
+def stage_status(dag: Dag, stage: Stage, locked: dict | None, hasher: Hasher) -> StageStatus:
+    """Why ``stage`` is stale against its lock entry (empty reasons: up to date)."""
+    st = StageStatus(stage.name)
+    if not locked:
+        st.reasons.append("never run (no entry in dvc.lock)")
+        return st
+    if locked.get("cmd") != stage.cmd:
+        st.reasons.append(f"command changed: {locked.get('cmd')!r} -> {stage.cmd!r}")
+    now = current_entry(dag, stage, hasher)
+    old_deps, new_deps = _by_path(locked.get("deps")), _by_path(now.get("deps"))
+    for path in sorted(set(old_deps) | set(new_deps)):
+        if path not in old_deps:
+            st.reasons.append(f"new dependency: {path}")
+        elif path not in new_deps:
+            st.reasons.append(f"dependency no longer listed: {path}")
+        elif "md5" not in new_deps[path]:
+            st.reasons.append(f"dependency deleted: {path}")
+        elif new_deps[path]["md5"] != old_deps[path].get("md5"):
+            st.reasons.append(f"dependency modified: {path}")
+    old_p = (locked.get("params") or {}).get(PARAMS_FILE, {})
+    new_p = (now.get("params") or {}).get(PARAMS_FILE, {})
+    st.reasons += _param_changes(old_p, new_p)
+    old_o, new_o = _by_path(locked.get("outs")), _by_path(now.get("outs"))
+    for path in sorted(set(old_o) | set(new_o)):
+        if path not in old_o:
+            st.reasons.append(f"new output: {path}")
+        elif path not in new_o:
+            st.reasons.append(f"output no longer listed: {path}")
+        elif "md5" not in new_o[path]:
+            st.reasons.append(f"output missing: {path}")
+        elif new_o[path]["md5"] != old_o[path].get("md5"):
+            st.reasons.append(f"output modified: {path}")
+    return st
+
+
+def info_of(entry: dict) -> HashInfo:
+    return HashInfo(entry["md5"], entry.get("size", 0), entry.get("nfiles"))

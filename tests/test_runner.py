@@ -1,0 +1,242 @@
+"""The runner through the CLI: lock file, status, skipping, forcing, the run-cache,
+diffs, imports, the workspace lock and killed stages.  Real files, real subprocesses."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import yaml
+
+from conftest import PIPELINE, TINY_2D
+from pipeline import paths
+from pipeline.hashing import Hasher
+
+DATASET = ["sample", "plan", "filter", "smooth", "midpoints"]
+
+
+def lock(ws):
+    return yaml.safe_load(ws.file("dvc.lock").read_text())
+
+
+def test_lock_file_is_dvcs_format(ws2d):
+    ws2d.cli("run", "midpoints", check=True)
+    doc = lock(ws2d)
+    assert doc["schema"] == "2.0" and list(doc["stages"]) == DATASET
+    plan = doc["stages"]["plan"]
+    assert list(plan) == ["cmd", "deps", "params", "outs"]
+    assert plan["cmd"] == "python -m stages.plan"
+    dep_paths = [d["path"] for d in plan["deps"]]
+    assert dep_paths == sorted(dep_paths) and "data/endpoints.parquet" in dep_paths
+    for d in plan["deps"] + plan["outs"]:
+        assert set(d) == {"path", "hash", "md5", "size"} and d["hash"] == "md5"
+    assert plan["params"]["params.yaml"]["plan"]["restarts"] == 2
+    assert plan["params"]["params.yaml"]["seed"] == 11
+    import hashlib
+    raw = ws2d.file(paths.PATHS_RAW).read_bytes()
+    out = {o["path"]: o for o in plan["outs"]}[paths.PATHS_RAW]
+    assert out["md5"] == hashlib.md5(raw).hexdigest() and out["size"] == len(raw)
+
+
+def test_directory_hash_as_dvc_computes_it(tmp_path):
+    import hashlib
+    (tmp_path / "d" / "sub").mkdir(parents=True)
+    (tmp_path / "d" / "b.txt").write_text("bee")
+    (tmp_path / "d" / "sub" / "a.txt").write_text("a")
+    info = Hasher(tmp_path).path("d")
+    entries = sorted([{"md5": hashlib.md5(b"bee").hexdigest(), "relpath": "b.txt"},
+                      {"md5": hashlib.md5(b"a").hexdigest(), "relpath": "sub/a.txt"}],
+                     key=lambda e: e["relpath"])
+    assert info.md5 == hashlib.md5(json.dumps(entries, sort_keys=True).encode()).hexdigest() + ".dir"
+    assert info.size == 4 and info.nfiles == 2
+
+
+def test_up_to_date_stages_are_skipped_and_force_reruns(ws2d):
+    ws2d.cli("run", "midpoints", check=True)
+    assert ws2d.cli("status", check=True).stdout.splitlines()[0] == "train:"
+    out = ws2d.cli("run", "midpoints", check=True).stdout
+    assert all(f"Stage '{s}' is up to date, skipping" in out for s in DATASET)
+    out = ws2d.cli("run", "filter", "--single", "--force", check=True).stdout
+    assert "Running stage 'filter' (forced)" in out and "sample" not in out
+    out = ws2d.cli("run", "midpoints", "--dry", check=True).stdout
+    assert "would run" not in out
+
+
+def test_status_says_why(ws2d):
+    ws2d.cli("run", "midpoints", check=True)
+    params = yaml.safe_load(ws2d.file("params.yaml").read_text())
+    params["filter"]["max_std"] = 1.5
+    ws2d.file("params.yaml").write_text(yaml.safe_dump(params))
+    ws2d.file(paths.PATHS_SMOOTH).unlink()
+    ws2d.file(paths.ENDPOINTS).write_bytes(ws2d.file(paths.ENDPOINTS).read_bytes() + b"x")
+    out = ws2d.cli("status", check=True).stdout
+    assert "filter:\n    param filter.max_std changed: 2.0 -> 1.5" in out
+    assert "smooth:\n    output missing: data/paths_smooth.parquet" in out
+    assert "sample:\n    output modified: data/endpoints.parquet" in out
+    assert "plan:\n    dependency modified: data/endpoints.parquet" in out
+    dvc = yaml.safe_load(ws2d.file("dvc.yaml").read_text())
+    dvc["stages"]["midpoints"]["cmd"] = "python -m stages.midpoints  # v2"
+    ws2d.file("dvc.yaml").write_text(yaml.safe_dump(dvc, sort_keys=False))
+    out = ws2d.cli("status", check=True).stdout
+    assert "command changed" in out
+    out = ws2d.cli("run", "midpoints", "--dry", check=True).stdout
+    assert "would run stage 'sample'" in out and "would run stage 'filter'" in out
+
+
+def test_hash_cache_skips_unchanged_files(ws2d):
+    ws2d.cli("run", "sample", check=True)
+    from pipeline.dag import load_dag
+    from pipeline.runner import status
+
+    d = load_dag(ws2d.path)
+    status(d)
+    h = Hasher(ws2d.path)
+    h.path(paths.ENDPOINTS)
+    assert h.computed == 0  # known inode, mtime and size: no rehash
+    ws2d.file(paths.ENDPOINTS).write_bytes(ws2d.file(paths.ENDPOINTS).read_bytes())
+    os.utime(ws2d.file(paths.ENDPOINTS), ns=(1, 1))
+    h = Hasher(ws2d.path)
+    h.path(paths.ENDPOINTS)
+    assert h.computed == 1
+
+
+def test_obstacle_edit_then_revert_restores_from_the_run_cache(ws2d):
+    ws2d.cli("run", "midpoints", check=True)
+    before = {p: ws2d.file(p).read_bytes() for p in (paths.PATHS_RAW, paths.MIDPOINTS)}
+    env_file = ws2d.file("data/envs/tiny2d.yaml")
+    original = env_file.read_text()
+    moved = yaml.safe_load(original)
+    moved["obstacles"][0]["box"]["high"] = [0.25, 0.2]
+    env_file.write_text(yaml.safe_dump(moved))
+    out = ws2d.cli("status", check=True).stdout
+    assert all(f"{s}:\n    dependency modified: data/envs/tiny2d.yaml" in out for s in DATASET)
+    out = ws2d.cli("run", "midpoints", check=True).stdout
+    assert out.count("Running stage") == 5
+    assert ws2d.file(paths.MIDPOINTS).read_bytes() != before[paths.MIDPOINTS]
+    env_file.write_text(original)
+    t0 = time.monotonic()
+    out = ws2d.cli("run", "midpoints", check=True).stdout
+    assert time.monotonic() - t0 < 10
+    assert out.count("restored from the run-cache") == 5 and "Running stage" not in out
+    assert {p: ws2d.file(p).read_bytes() for p in before} == before
+    assert ws2d.cli("status", check=True).stdout.startswith("train:")
+    diff = ws2d.cli("diff", "run:1", "run:2", check=True).stdout
+    assert "modified  data/paths_raw.parquet" in diff and "path length: mean" in diff
+    assert "N1 midpoints" in diff
+    same = ws2d.cli("diff", "run:1", "workspace", check=True).stdout
+    assert "artefacts: unchanged" in same
+
+
+def test_diff_of_params_metrics_and_two_files(ws2d, tmp_path):
+    ws2d.cli("run", "all", check=True)
+    keep = tmp_path / "old.parquet"
+    keep.write_bytes(ws2d.file(paths.PATHS_SMOOTH).read_bytes())
+    params = yaml.safe_load(ws2d.file("params.yaml").read_text())
+    params["plan"]["restarts"] = 3
+    ws2d.file("params.yaml").write_text(yaml.safe_dump(params))
+    ws2d.cli("run", "all", check=True)
+    out = ws2d.cli("diff", check=True).stdout
+    assert "plan.restarts: 2 -> 3" in out
+    assert "modified  metrics/evaluate.json" in out and "collision_free_rate" in out
+    out = ws2d.cli("diff", str(keep), paths.PATHS_SMOOTH, check=True).stdout
+    assert "rows: 40 -> 40" in out and "path length: mean" in out
+    bad = ws2d.cli("diff", "run:99")
+    assert bad.returncode != 0 and "no recorded run 'run:99'" in bad.stderr
+
+
+def test_import_a_shared_dataset(ws2d, tmp_path):
+    ws2d.cli("run", "midpoints", check=True)
+    shared = tmp_path / "shared.parquet"
+    shared.write_bytes(ws2d.file(paths.MIDPOINTS).read_bytes())
+    from conftest import make_workspace
+    (tmp_path / "other").mkdir()
+    other = make_workspace(tmp_path / "other")
+    other.write_params(other.write_env(TINY_2D))
+    out = other.cli("import", str(shared), check=True).stdout
+    assert "as the output of stage 'midpoints'" in out
+    out = other.cli("run", "all", check=True).stdout
+    assert "Running stage 'plan'" not in out and "Running stage 'train'" in out
+    assert "Stage 'midpoints' uses the imported" in out
+    assert other.cli("status", check=True).stdout.strip() == "Data and pipelines are up to date."
+    # a dataset of another environment is refused, naming both
+    moved = dict(TINY_2D, name="elsewhere")
+    other.write_params(other.write_env(moved))
+    bad = other.cli("import", str(shared))
+    assert bad.returncode == 6 and "made for environment 'tiny2d'" in bad.stderr
+    assert "active one is 'elsewhere'" in bad.stderr
+
+
+def test_second_run_refuses_while_the_first_holds_the_workspace(ws2d):
+    ws2d.write_params("data/envs/tiny2d.yaml", sample={"n_pairs": 400}, plan={"restarts": 4})
+    first = subprocess.Popen([*PIPELINE, "run", "plan"], cwd=ws2d.path, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while not ws2d.file(".pipeline/run.lock").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    second = ws2d.cli("run", "plan")
+    first.communicate(timeout=300)
+    assert first.returncode == 0
+    assert second.returncode == 9 and "another `pipeline run`" in second.stderr
+    assert "wait for it to finish" in second.stderr
+
+
+def _wait_for(pred, timeout=60):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_sigkill_mid_stage_leaves_it_stale_and_the_next_run_completes(ws2d):
+    ws2d.write_params("data/envs/tiny2d.yaml", sample={"n_pairs": 600}, plan={"restarts": 4})
+    ws2d.cli("run", "sample", check=True)
+    proc = subprocess.Popen([*PIPELINE, "run", "midpoints"], cwd=ws2d.path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    assert _wait_for(lambda: any(p.name.startswith(".paths_raw") for p in ws2d.file("data").iterdir()))
+    os.killpg(proc.pid, signal.SIGKILL)  # the runner, the stage and its workers at once
+    proc.wait()
+    assert not ws2d.file(paths.PATHS_RAW).exists()  # no half-written file under the final name
+    out = ws2d.cli("status", check=True).stdout
+    assert "plan:\n    never run" in out and "sample" not in out
+    done = ws2d.cli("run", "midpoints", check=True).stdout  # the dead run's lock does not block
+    assert "Running stage 'plan'" in done
+    assert ws2d.cli("status", check=True).stdout.startswith("train:")
+
+
+def test_a_corrupted_output_is_restored_from_the_cache(ws2d):
+    ws2d.cli("run", "plan", check=True)
+    good = ws2d.file(paths.PATHS_RAW).read_bytes()
+    ws2d.file(paths.PATHS_RAW).write_bytes(b"PAR1 truncated")
+    assert "output modified: data/paths_raw.parquet" in ws2d.cli("status", check=True).stdout
+    out = ws2d.cli("run", "plan", check=True).stdout
+    assert "Stage 'plan' restored from the run-cache" in out
+    assert ws2d.file(paths.PATHS_RAW).read_bytes() == good
+
+
+def test_failed_stage_stops_the_run_and_skips_its_dependents(ws2d):
+    ws2d.cli("run", "plan", check=True)
+    dvc = yaml.safe_load(ws2d.file("dvc.yaml").read_text())
+    dvc["stages"]["filter"]["cmd"] = "python -m stages.filter && exit 3"
+    ws2d.file("dvc.yaml").write_text(yaml.safe_dump(dvc, sort_keys=False))
+    out = ws2d.cli("run", "midpoints")
+    assert out.returncode == 8
+    assert "stage 'filter' failed (exit code 3)" in out.stderr
+    assert "Skipped stage 'smooth': an upstream stage failed" in out.stdout
+    stages = lock(ws2d)["stages"]
+    assert "plan" in stages and "filter" not in stages  # finished stages keep their entries
+    assert "filter:\n    never run" in ws2d.cli("status", check=True).stdout
+
+
+def test_dag_command(ws2d):
+    text = ws2d.cli("dag", check=True).stdout
+    assert "evaluate  <- midpoints, train" in text
+    mer = ws2d.cli("dag", "--mermaid", check=True).stdout
+    assert mer.startswith("flowchart TD") and "    plan --> filter" in mer
