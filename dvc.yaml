@@ -14,11 +14,16 @@ stages:
       - pipeline/errors.py
       - pipeline/feasibility.py
       - pipeline/geometry.py
+      - pipeline/hashing.py
       - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
+      - pipeline/planning.py
       - pipeline/progress.py
+      - pipeline/seeds.py
       - pipeline/stage_main.py
+      - pipeline/worker.py
+      - pipeline/worker_preload.py
     params:
       - seed
       - sample
@@ -37,13 +42,16 @@ stages:
       - pipeline/errors.py
       - pipeline/feasibility.py
       - pipeline/geometry.py
+      - pipeline/hashing.py
       - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
       - pipeline/planning.py
       - pipeline/progress.py
+      - pipeline/seeds.py
       - pipeline/stage_main.py
       - pipeline/worker.py
+      - pipeline/worker_preload.py
     params:
       - seed
       - plan
@@ -64,11 +72,16 @@ stages:
       - pipeline/errors.py
       - pipeline/feasibility.py
       - pipeline/geometry.py
+      - pipeline/hashing.py
       - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
+      - pipeline/planning.py
       - pipeline/progress.py
+      - pipeline/seeds.py
       - pipeline/stage_main.py
+      - pipeline/worker.py
+      - pipeline/worker_preload.py
     params:
       - filter
     outs:
@@ -88,13 +101,16 @@ stages:
       - pipeline/errors.py
       - pipeline/feasibility.py
       - pipeline/geometry.py
+      - pipeline/hashing.py
       - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
       - pipeline/planning.py
       - pipeline/progress.py
+      - pipeline/seeds.py
       - pipeline/stage_main.py
       - pipeline/worker.py
+      - pipeline/worker_preload.py
     params:
       - seed
       - plan
@@ -114,11 +130,16 @@ stages:
       - pipeline/errors.py
       - pipeline/feasibility.py
       - pipeline/geometry.py
+      - pipeline/hashing.py
       - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
+      - pipeline/planning.py
       - pipeline/progress.py
+      - pipeline/seeds.py
       - pipeline/stage_main.py
+      - pipeline/worker.py
+      - pipeline/worker_preload.py
     params:
       - midpoints
     outs:
@@ -134,13 +155,13 @@ stages:
       - pipeline/env.py
       - pipeline/errors.py
       - pipeline/geometry.py
+      - pipeline/hashing.py
       - pipeline/nets.py
-      - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
       - pipeline/plots.py
-      - pipeline/progress.py
       - pipeline/recall.py
+      - pipeline/seeds.py
       - pipeline/stage_main.py
       - pipeline/training.py
     params:
@@ -164,6 +185,7 @@ stages:
       - pipeline/errors.py
       - pipeline/evaluation.py
       - pipeline/geometry.py
+      - pipeline/hashing.py
       - pipeline/mcap_export.py
       - pipeline/nets.py
       - pipeline/parallel.py
@@ -173,9 +195,11 @@ stages:
       - pipeline/plots.py
       - pipeline/progress.py
       - pipeline/recall.py
+      - pipeline/seeds.py
       - pipeline/stage_main.py
       - pipeline/training.py
       - pipeline/worker.py
+      - pipeline/worker_preload.py
     params:
       - seed
       - smooth

@@ -21,7 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from pipeline.dataset import _planner_kwargs, sample_endpoints  # noqa: E402
 from pipeline.env import load_env  # noqa: E402
-from pipeline.parallel import derive_seed, run_chunks  # noqa: E402
+from pipeline.parallel import run_chunks  # noqa: E402
+from pipeline.seeds import derive_seed  # noqa: E402
 from pipeline.params import PlanParams, Resources  # noqa: E402
 from pipeline.planning import Planner  # noqa: E402
 

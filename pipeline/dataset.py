@@ -18,7 +18,8 @@ from . import feasibility, paths
 from .env import Environment, load_env
 from .errors import UnsolvableError
 from .geometry import path_length, point_at_fraction
-from .parallel import derive_seed, n_workers, run_chunks
+from .parallel import n_workers, run_chunks
+from .seeds import derive_seed
 from .params import Params
 
 
@@ -78,9 +79,6 @@ def run_sample(params: Params, root: Path = Path(".")) -> dict:
 # ---------------------------------------------------------------------------
 # plan
 
-RAW_SCHEMA_FIELDS = ("pair_id", "restart", "status", "checks", "n_states", "length", "states")
-
-
 def _raw_schema(dim: int) -> pa.Schema:
     return pa.schema([("pair_id", pa.int64()), ("restart", pa.int32()), ("status", pa.string()),
                       ("checks", pa.int64()), ("n_states", pa.int32()), ("length", pa.float64()),
@@ -134,51 +132,99 @@ def probe_solvable(env: Environment, params: Params, starts, goals) -> None:
             f"plan.max_checks.")
 
 
+def _plan_jobs(env, params: Params, pair_ids, starts, goals, skip: set):
+    p = params.plan
+    for c, lo in enumerate(range(0, len(pair_ids), p.chunk_size)):
+        if c in skip:
+            continue
+        sl = slice(lo, lo + p.chunk_size)
+        items = [(int(i), s.tolist(), g.tolist()) for i, s, g in zip(pair_ids[sl], starts[sl], goals[sl])]
+        yield {"op": "plan", "env": env.canonical_json(), "seed": derive_seed(params.seed, "plan", c),
+               "planner": _planner_kwargs(p), "restarts": p.restarts, "items": items, "chunk": c,
+               "units": len(items)}
+
+
+def partial_dir(root: Path, env: Environment, params: Params, endpoints_md5: str) -> Path:
+    """Where finished chunks of one planning run wait, keyed by everything that shapes them."""
+    import hashlib
+    import json
+
+    key = json.dumps({"env": env.canonical_json(), "plan": params.section_dict("plan"),
+                      "seed": params.seed, "endpoints": endpoints_md5}, sort_keys=True)
+    return root / ".pipeline" / "partial" / "plan" / hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
 def run_plan(params: Params, root: Path = Path(".")) -> dict:
+    """Plan every pair, chunk by chunk; resumable.
+
+    Each finished chunk is written at once to ``.pipeline/partial/plan/<key>/``
+    (with its wall-clock times, which stay out of the dataset).  A run that is
+    interrupted (Ctrl-C, SIGKILL, a lost worker) resumes from the finished
+    chunks; the artefact is then assembled from the chunk files in order, one
+    row group per chunk, so it is identical to an uninterrupted run and memory
+    does not grow with the number of pairs.
+    """
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    from .hashing import md5_file
+
     env = _env(params, root)
     table, _ = art.read_table(root / paths.ENDPOINTS, "endpoints", env)
     pair_ids = table.column("pair_id").to_numpy()
     starts = art.column_points(table, "start")
     goals = art.column_points(table, "goal")
+    del table
     p = params.plan
-    probe_solvable(env, params, starts, goals)
-    jobs, counts = [], []
-    for c, lo in enumerate(range(0, len(pair_ids), p.chunk_size)):
-        sl = slice(lo, lo + p.chunk_size)
-        items = [(int(i), s.tolist(), g.tolist()) for i, s, g in zip(pair_ids[sl], starts[sl], goals[sl])]
-        jobs.append({"op": "plan", "env": env.canonical_json(),
-                     "seed": derive_seed(params.seed, "plan", c), "planner": _planner_kwargs(p),
-                     "restarts": p.restarts, "items": items, "chunk": c})
-        counts.append(len(items))
+    n_chunks = -(-len(pair_ids) // p.chunk_size)
+    part = partial_dir(root, env, params, md5_file(root / paths.ENDPOINTS))
+    done = {int(f.stem.split("-")[1]) for f in part.glob("chunk-*.parquet")} if part.is_dir() else set()
+    if done:
+        say(f"plan: resuming: {len(done)} of {n_chunks} chunks were planned by an earlier run")
+    else:
+        probe_solvable(env, params, starts, goals)
+    part.mkdir(parents=True, exist_ok=True)
+    schema = _raw_schema(env.dimension).append(pa.field("seconds", pa.float64()))
+    todo = sum(min(p.chunk_size, len(pair_ids) - c * p.chunk_size) for c in range(n_chunks)
+               if c not in done)
+    timeout = p.time_limit * p.restarts * p.chunk_size + 120  # the safety net of every solve, plus slack
+    jobs = _plan_jobs(env, params, pair_ids, starts, goals, done)
+    todo_chunks = [c for c in range(n_chunks) if c not in done]
+    results = run_chunks(jobs, params.resources, "plan", timeout=timeout, total=todo)
+    for chunk, rows in zip(todo_chunks, results):  # results come in job order
+        t = _raw_rows_table(rows, env.dimension)
+        t = t.append_column("seconds", pa.array([r[5] for r in rows], pa.float64()))
+        art.write_table(part / f"chunk-{chunk:06d}.parquet", t.cast(schema), {})
+    # assemble the artefact from the chunks, in order, one row group each
     meta = art.make_metadata("raw_paths", "plan", params.section_dict("plan"), env, params.seed)
-    timing = {"seconds": [], "status": {}}
-    solved_pairs = set()
-    all_pairs = set(int(i) for i in pair_ids)
-    # a wall-clock timeout per chunk: the safety net of every solve, plus slack
-    timeout = p.time_limit * p.restarts * p.chunk_size + 120
+    secs, status_counts, solved = [], {}, set()
     with art.ParquetSink(root / paths.PATHS_RAW, _raw_schema(env.dimension), meta) as sink:
-        for rows in run_chunks(jobs, params.resources, "plan", counts, timeout=timeout):
-            sink.write(_raw_rows_table(rows, env.dimension))
-            for pid, _r, status, _s, _c, sec in rows:
-                timing["seconds"].append(sec)
-                timing["status"][status] = timing["status"].get(status, 0) + 1
+        for c in range(n_chunks):
+            t = pq.read_table(part / f"chunk-{c:06d}.parquet")
+            secs.extend(t.column("seconds").to_pylist())
+            sink.write(t.drop_columns(["seconds"]))
+            for pid, status in zip(t.column("pair_id").to_pylist(), t.column("status").to_pylist()):
+                status_counts[status] = status_counts.get(status, 0) + 1
                 if status == "exact":
-                    solved_pairs.add(pid)
-    secs = np.asarray(timing["seconds"])
-    unsolved = sorted(all_pairs - solved_pairs)
+                    solved.add(pid)
+    secs = np.asarray(secs)
+    unsolved = sorted(set(pair_ids.tolist()) - solved)
     report = {
         "environment": env.name, "planner": p.planner, "restarts": p.restarts,
-        "n_pairs": len(all_pairs), "solves": int(len(secs)), "status_counts": timing["status"],
-        "solved_pairs": len(solved_pairs), "unsolved_pair_ids": unsolved,
+        "n_pairs": int(len(pair_ids)), "solves": int(len(secs)), "status_counts": status_counts,
+        "solved_pairs": len(solved), "unsolved_pair_ids": unsolved,
+        "resumed_chunks": len(done), "chunks": n_chunks,
         "solve_seconds_total": float(secs.sum()), "solve_ms_median": float(np.median(secs) * 1e3),
         "solve_ms_mean": float(secs.mean() * 1e3),
         "note": "wall-clock times vary run to run; they are kept out of the dataset artefact",
     }
     art.write_json(root / paths.PLAN_TIMING, report)
-    say(f"plan: {len(solved_pairs)}/{len(all_pairs)} pairs solved ({len(secs)} solves, "
+    shutil.rmtree(part, ignore_errors=True)
+    say(f"plan: {len(solved)}/{len(pair_ids)} pairs solved ({len(secs)} solves, "
         f"median {report['solve_ms_median']:.1f} ms); unsolved: {len(unsolved)}")
-    if timing["status"].get("wallclock"):
-        say(f"plan: warning: {timing['status']['wallclock']} solves hit the wall-clock safety net "
+    if status_counts.get("wallclock"):
+        say(f"plan: warning: {status_counts['wallclock']} solves hit the wall-clock safety net "
             f"(plan.time_limit); those results depend on machine load. Raise plan.time_limit.")
     return report
 
@@ -198,35 +244,53 @@ def outlier_mask(lengths: np.ndarray, max_std: float) -> np.ndarray:
 
 
 def run_filter(params: Params, root: Path = Path(".")) -> dict:
+    """Two passes: the length statistics from two columns, then row group by row group."""
+    import pyarrow.parquet as pq
+
     env = _env(params, root)
-    table, _ = art.read_table(root / paths.PATHS_RAW, "raw_paths", env)
-    solved = pc.equal(table.column("status"), "exact").to_numpy(zero_copy_only=False)
-    lengths = table.column("length").to_numpy()
-    keep = np.zeros(len(table), dtype=bool)
-    inlier = outlier_mask(lengths[solved], params.filter.max_std)
-    keep[np.flatnonzero(solved)[inlier]] = True
-    mean = float(lengths[solved].mean()) if solved.any() else float("nan")
-    std = float(lengths[solved].std()) if solved.any() else float("nan")
-    dropped = []
-    pid = table.column("pair_id").to_numpy()
-    rst = table.column("restart").to_numpy()
-    status = table.column("status").to_pylist()
-    for i in np.flatnonzero(~keep):
-        reason = f"status {status[i]}" if not solved[i] else "length outlier"
-        dropped.append({"pair_id": int(pid[i]), "restart": int(rst[i]), "reason": reason,
-                        "length": float(lengths[i]),
-                        "z": float((lengths[i] - mean) / std) if solved[i] and std > 0 else None})
-    kept = table.filter(pa.array(keep))
-    stats = {"rows_in": len(table), "rows_kept": int(keep.sum()), "length_mean": mean,
-             "length_std": std, "max_std": params.filter.max_std,
-             "pairs_in": int(len(np.unique(pid))), "pairs_kept": int(len(np.unique(pid[keep])))}
-    meta = art.make_metadata("raw_paths", "filter", params.section_dict("filter"), env,
-                             params.seed, stats)
-    art.write_table(root / paths.PATHS_FILTERED, kept, meta)
+    src = root / paths.PATHS_RAW
+    meta_in = art.read_metadata(src)
+    art.check_metadata(src, meta_in, "raw_paths", env)
+    try:
+        cols = pq.read_table(src, columns=["status", "length"])
+        pf = pq.ParquetFile(src)
+    except (pa.ArrowException, OSError) as exc:
+        raise art.ArtifactError(f"{src}: cannot read its data ({exc}); rerun `pipeline run plan`") from None
+    solved_all = pc.equal(cols.column("status"), "exact").to_numpy(zero_copy_only=False)
+    lengths_all = cols.column("length").to_numpy()
+    ok = lengths_all[solved_all]
+    mean = float(ok.mean()) if len(ok) else float("nan")
+    std = float(ok.std()) if len(ok) else float("nan")
+    max_std = params.filter.max_std
+    dropped, rows_in, rows_kept, pairs_in, pairs_kept = [], 0, 0, set(), set()
+    stats_meta = {"length_mean": mean, "length_std": std, "max_std": max_std}
+    meta = art.make_metadata("raw_paths", "filter", params.section_dict("filter"), env, params.seed,
+                             stats_meta)
+    with art.ParquetSink(root / paths.PATHS_FILTERED, pf.schema_arrow.remove_metadata(), meta) as sink:
+        for g in range(pf.num_row_groups):
+            t = pf.read_row_group(g)
+            solved = pc.equal(t.column("status"), "exact").to_numpy(zero_copy_only=False)
+            lengths = t.column("length").to_numpy()
+            keep = solved & (np.abs(lengths - mean) <= max_std * std) if std > 0 else solved.copy()
+            pid = t.column("pair_id").to_numpy()
+            rst = t.column("restart").to_numpy()
+            status = t.column("status").to_pylist()
+            for i in np.flatnonzero(~keep):
+                reason = f"status {status[i]}" if not solved[i] else "length outlier"
+                dropped.append({"pair_id": int(pid[i]), "restart": int(rst[i]), "reason": reason,
+                                "length": float(lengths[i]),
+                                "z": float((lengths[i] - mean) / std) if solved[i] and std > 0 else None})
+            sink.write(t.filter(pa.array(keep)))
+            rows_in += len(t)
+            rows_kept += int(keep.sum())
+            pairs_in.update(pid.tolist())
+            pairs_kept.update(pid[keep].tolist())
+    stats = {"rows_in": rows_in, "rows_kept": rows_kept, **stats_meta,
+             "pairs_in": len(pairs_in), "pairs_kept": len(pairs_kept)}
     art.write_json(root / paths.FILTER_REPORT, {**stats, "dropped": dropped})
     n_out = sum(d["reason"] == "length outlier" for d in dropped)
-    say(f"filter: kept {stats['rows_kept']}/{stats['rows_in']} paths ({n_out} length outliers, "
-        f"{len(dropped) - n_out} unsolved); {stats['pairs_kept']}/{stats['pairs_in']} pairs remain")
+    say(f"filter: kept {rows_kept}/{rows_in} paths ({n_out} length outliers, "
+        f"{len(dropped) - n_out} unsolved); {len(pairs_kept)}/{len(pairs_in)} pairs remain")
     return stats
 
 
@@ -241,58 +305,102 @@ def _smooth_schema(dim: int) -> pa.Schema:
                       ("states", art.path_type(dim))])
 
 
-def run_smooth(params: Params, root: Path = Path(".")) -> dict:
-    env = _env(params, root)
-    table, _ = art.read_table(root / paths.PATHS_FILTERED, "raw_paths", env)
-    dim = env.dimension
-    pid = table.column("pair_id").to_numpy()
-    rst = table.column("restart").to_numpy()
-    states = art.column_paths(table, "states")
-    raw_len = table.column("length").to_numpy()
-    order = np.lexsort((rst, pid))
-    uniq = np.unique(pid)
-    chunk = params.plan.chunk_size
-    jobs, counts = [], []
-    for c, lo in enumerate(range(0, len(uniq), chunk)):
-        ids = set(uniq[lo:lo + chunk].tolist())
-        items = [(int(pid[i]), int(rst[i]), states[i].tolist()) for i in order if pid[i] in ids]
-        jobs.append({"op": "smooth", "env": env.canonical_json(),
-                     "seed": derive_seed(params.seed, "smooth", c),
-                     "planner": _planner_kwargs(params.plan), "steps": list(params.smooth.steps),
-                     "items": items, "chunk": c})
-        counts.append(len(ids))
-    raw_by_key = {(int(pid[i]), int(rst[i])): float(raw_len[i]) for i in range(len(pid))}
-    best: dict[int, tuple] = {}
-    n_cand: dict[int, int] = {}
-    for rows in run_chunks(jobs, params.resources, "smooth", counts):
-        for p_id, r, sm in rows:
-            arr = np.asarray(sm, dtype=float).reshape(-1, dim)
-            length = path_length(arr)
-            n_cand[p_id] = n_cand.get(p_id, 0) + 1
-            cur = best.get(p_id)
-            first = params.smooth.keep == "first"
-            if cur is None or (not first and length < cur[1]):
-                best[p_id] = (r, length, arr)
+def iter_pair_groups(path: Path, max_pairs: int):
+    """Yield tables of whole pairs (all their rows), at most ``max_pairs`` pairs each,
+    reading one row group at a time; rows of a pair must be contiguous, as every
+    stage writes them."""
+    import pyarrow.parquet as pq
+
+    pf = pq.ParquetFile(path)
+    carry = None
+    for g in range(pf.num_row_groups):
+        t = pf.read_row_group(g)
+        if carry is not None:
+            t = pa.concat_tables([carry, t])
+            carry = None
+        pid = t.column("pair_id").to_numpy()
+        if not len(pid):
+            continue
+        starts = np.flatnonzero(np.r_[True, pid[1:] != pid[:-1]])
+        last = starts[-1]
+        if g < pf.num_row_groups - 1:  # the last pair may continue in the next row group
+            carry, t, starts = t.slice(last), t.slice(0, last), starts[:-1]
+        for k in range(0, len(starts), max_pairs):
+            lo = starts[k]
+            hi = starts[k + max_pairs] if k + max_pairs < len(starts) else len(t)
+            yield t.slice(lo, hi - lo)
+    if carry is not None and len(carry):
+        yield carry
+
+
+def _smooth_jobs(env, params: Params, src: Path):
+    for c, t in enumerate(iter_pair_groups(src, params.plan.chunk_size)):
+        items = [(int(i), int(r), s.tolist()) for i, r, s in
+                 zip(t.column("pair_id").to_numpy(), t.column("restart").to_numpy(),
+                     art.column_paths(t, "states"))]
+        yield {"op": "smooth", "env": env.canonical_json(), "seed": derive_seed(params.seed, "smooth", c),
+               "planner": _planner_kwargs(params.plan), "steps": list(params.smooth.steps),
+               "items": items, "chunk": c, "units": len(set(i for i, _, _ in items)),
+               "raw_length": dict(zip(zip(t.column("pair_id").to_pylist(), t.column("restart").to_pylist()),
+                                      t.column("length").to_pylist()))}
+
+
+def _best_table(rows, raw_length: dict, dim: int, keep: str) -> pa.Table:
+    best, n_cand = {}, {}
+    for p_id, r, sm in rows:
+        arr = np.asarray(sm, dtype=float).reshape(-1, dim)
+        length = path_length(arr)
+        n_cand[p_id] = n_cand.get(p_id, 0) + 1
+        cur = best.get(p_id)
+        if cur is None or (keep == "shortest" and length < cur[1]):
+            best[p_id] = (r, length, arr)
     ids = sorted(best)
-    out = pa.table({
+    return pa.table({
         "pair_id": pa.array(ids, pa.int64()),
         "restart": pa.array([best[i][0] for i in ids], pa.int32()),
         "n_candidates": pa.array([n_cand[i] for i in ids], pa.int32()),
-        "raw_length": pa.array([raw_by_key[(i, best[i][0])] for i in ids], pa.float64()),
+        "raw_length": pa.array([raw_length[(i, best[i][0])] for i in ids], pa.float64()),
         "length": pa.array([best[i][1] for i in ids], pa.float64()),
         "start": art.points_array(np.array([best[i][2][0] for i in ids]).reshape(-1, dim)),
         "goal": art.points_array(np.array([best[i][2][-1] for i in ids]).reshape(-1, dim)),
         "states": art.paths_array([best[i][2] for i in ids], dim),
     }, schema=_smooth_schema(dim))
-    raw_mean = float(np.mean([raw_by_key[(i, best[i][0])] for i in ids])) if ids else 0.0
-    stats = {"pairs": len(ids), "mean_length": float(np.mean([best[i][1] for i in ids])) if ids else 0.0,
-             "mean_raw_length_of_kept": raw_mean}
+
+
+def run_smooth(params: Params, root: Path = Path(".")) -> dict:
+    """Smooth chunk by chunk of pairs (streamed in and out), keeping one path per pair."""
+    import pyarrow.parquet as pq
+
+    env = _env(params, root)
+    src = root / paths.PATHS_FILTERED
+    art.check_metadata(src, art.read_metadata(src), "raw_paths", env)
+    dim = env.dimension
+    n_pairs = len(pc.unique(pq.read_table(src, columns=["pair_id"]).column("pair_id")))
+    raw_lengths: dict = {}
+    n_out, len_sum, raw_sum, most = 0, 0.0, 0.0, 0
+    jobs = _smooth_jobs(env, params, src)
+
+    def tracked():
+        for job in jobs:
+            raw_lengths[job["chunk"]] = job.pop("raw_length")
+            yield job
+
+    meta_stats: dict = {}
     meta = art.make_metadata("smooth_paths", "smooth",
                              {**params.section_dict("smooth"), "planner": params.section_dict("plan")},
-                             env, params.seed, stats)
-    art.write_table(root / paths.PATHS_SMOOTH, out, meta)
-    say(f"smooth: {len(ids)} pairs, mean length {stats['mean_length']:.3f} "
-        f"(raw {raw_mean:.3f}), shortest of up to {max(n_cand.values(), default=0)} restarts")
+                             env, params.seed, meta_stats)
+    with art.ParquetSink(root / paths.PATHS_SMOOTH, _smooth_schema(dim), meta) as sink:
+        for c, rows in enumerate(run_chunks(tracked(), params.resources, "smooth", total=n_pairs)):
+            t = _best_table(rows, raw_lengths.pop(c), dim, params.smooth.keep)
+            sink.write(t)
+            n_out += len(t)
+            len_sum += float(pc.sum(t.column("length")).as_py() or 0)
+            raw_sum += float(pc.sum(t.column("raw_length")).as_py() or 0)
+            most = max(most, int(pc.max(t.column("n_candidates")).as_py() or 0))
+    stats = {"pairs": n_out, "mean_length": len_sum / max(n_out, 1),
+             "mean_raw_length_of_kept": raw_sum / max(n_out, 1)}
+    say(f"smooth: {n_out} pairs, mean length {stats['mean_length']:.3f} "
+        f"(raw {stats['mean_raw_length_of_kept']:.3f}), shortest of up to {most} restarts")
     return stats
 
 
@@ -352,14 +460,22 @@ def midpoint_table(pair_ids, paths_list, depth: int, dim: int) -> pa.Table:
 
 
 def run_midpoints(params: Params, root: Path = Path(".")) -> dict:
+    """Streamed: one row group of midpoint rows per row group of smoothed paths."""
+    import pyarrow.parquet as pq
+
     env = _env(params, root)
-    table, _ = art.read_table(root / paths.PATHS_SMOOTH, "smooth_paths", env)
+    src = root / paths.PATHS_SMOOTH
+    art.check_metadata(src, art.read_metadata(src), "smooth_paths", env)
     depth = params.midpoints.depth
-    out = midpoint_table(table.column("pair_id").to_numpy(), art.column_paths(table, "states"),
-                         depth, env.dimension)
-    stats = {"depth": depth, "networks": 2**depth - 1, "pairs": len(table)}
+    pf = pq.ParquetFile(src)
+    n = 0
     meta = art.make_metadata("midpoints", "midpoints", params.section_dict("midpoints"), env,
-                             params.seed, stats)
-    art.write_table(root / paths.MIDPOINTS, out, meta)
-    say(f"midpoints: depth {depth}: {2**depth - 1} network tables of {len(table)} pairs")
-    return stats
+                             params.seed, {"depth": depth, "networks": 2**depth - 1})
+    with art.ParquetSink(root / paths.MIDPOINTS, _mid_schema(env.dimension), meta) as sink:
+        for g in range(pf.num_row_groups):
+            t = pf.read_row_group(g, columns=["pair_id", "states"])
+            sink.write(midpoint_table(t.column("pair_id").to_numpy(), art.column_paths(t, "states"),
+                                      depth, env.dimension))
+            n += len(t)
+    say(f"midpoints: depth {depth}: {2**depth - 1} network tables of {n} pairs")
+    return {"depth": depth, "networks": 2**depth - 1, "pairs": n}

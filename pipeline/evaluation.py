@@ -16,7 +16,8 @@ from .env import load_env
 from .errors import ArtifactError
 from .geometry import path_collisions, path_length
 from .nets import forward_numpy
-from .parallel import derive_seed, run_chunks
+from .parallel import run_chunks
+from .seeds import derive_seed
 from .params import Params
 from .recall import load_model
 from .training import MidpointData, normalise

@@ -44,7 +44,7 @@ def md5_bytes(data: bytes) -> str:
     return hashlib.md5(data).hexdigest()
 
 
-def _md5_file(path: Path) -> str:
+def md5_file(path: Path) -> str:
     h = hashlib.md5()
     with open(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
@@ -81,7 +81,7 @@ class Hasher:
         hit = self._cache.get(key)
         if hit and hit[:3] == stamp:
             return HashInfo(hit[3], st.st_size)
-        md5 = _md5_file(p)
+        md5 = md5_file(p)
         self.computed += 1
         self._cache[key] = stamp + [md5]
         self._dirty = True

@@ -1,14 +1,23 @@
 """Run chunks of OMPL work in parallel, each in a fresh worker process.
 
-joblib schedules the chunks (``backend``: loky, or a cluster backend such as
-dask); each scheduled task starts ``python -m pipeline.worker`` and passes it
-the chunk as a pickle of plain values.  Results come back in chunk order, so
-the caller can stream them to disk as they finish.
+OMPL's RNG can be seeded once per process, so every chunk needs a process of
+its own.  Two ways to get one:
+
+* forked from a fork server that has already imported OMPL and this package
+  (about 10 ms a chunk; the ``local`` backend);
+* ``python -m pipeline.worker`` as a subprocess (about 150 ms a chunk), from
+  the workers of joblib's backends (loky, dask, ray), which are foreign
+  processes that may not fork (dask's are daemonic).
+
+The ``backend`` decides who schedules the chunks: ``local`` (default) threads
+in this process, ``loky``, ``dask`` or ``ray`` through joblib, or
+``sequential``.  Results come back in chunk order, so the caller can stream
+them to disk as they finish.  A chunk whose process dies is retried once, then
+reported with the pair ids it held.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 import pickle
 import subprocess
@@ -25,18 +34,83 @@ class WorkerCrashed(PipelineError):
     exit_code = 10
 
 
-def derive_seed(*parts) -> int:
-    """A positive 31-bit seed from the global seed and names/indices (order matters)."""
-    digest = hashlib.sha256("/".join(map(str, parts)).encode()).digest()
-    return int.from_bytes(digest[:4], "little") % (2**31 - 2) + 1
-
-
 def _project_root() -> str:
     return str(Path(__file__).resolve().parent.parent)
 
 
+_FORK_CTX = None
+
+
+def _fork_context():
+    global _FORK_CTX
+    if _FORK_CTX is None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["pipeline.worker_preload"])
+        _FORK_CTX = ctx
+    return _FORK_CTX
+
+
+def _child(job, conn) -> None:
+    from .worker import run_job
+
+    try:
+        conn.send(("ok", run_job(job)))
+    except BaseException as exc:  # report, then exit non-zero
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        raise SystemExit(1) from None
+    finally:
+        conn.close()
+
+
+def run_forked(job: dict, timeout: float | None = None):
+    """Run one job in a process forked from the preloaded fork server."""
+    ctx = _fork_context()
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(job, send), daemon=True)
+    proc.start()
+    send.close()
+    try:
+        if not recv.poll(timeout):
+            proc.kill()
+            proc.join()
+            raise WorkerCrashed(f"worker for chunk {job.get('chunk')} ran past {timeout:.0f} s "
+                                f"(pairs {_pair_span(job)})")
+        kind, payload = recv.recv()
+    except EOFError:
+        kind, payload = "died", None
+    finally:
+        recv.close()
+    proc.join()
+    if kind == "ok":
+        return payload
+    if kind == "error":
+        raise WorkerCrashed(f"worker for chunk {job.get('chunk')} failed ({payload}); pairs "
+                            f"{_pair_span(job)} were lost")
+    code = proc.exitcode
+    how = f"killed by signal {-code}" if code and code < 0 else f"exit code {code}"
+    raise WorkerCrashed(f"worker for chunk {job.get('chunk')} died ({how}); pairs "
+                        f"{_pair_span(job)} were lost")
+
+
+def run_with_retry(job: dict, timeout: float | None = None, retries: int = 1, spawn: bool = False):
+    """A chunk whose process dies is run once more (same seed, same result) before failing.
+
+    ``spawn``: start ``python -m pipeline.worker`` instead of forking, for
+    callers that are themselves foreign worker processes (loky, dask, ray).
+    """
+    for attempt in range(retries + 1):
+        try:
+            return run_in_subprocess(job, timeout) if spawn else run_forked(job, timeout)
+        except WorkerCrashed as exc:
+            if attempt == retries:
+                raise
+            print(f"  warning: {exc}; retrying the chunk", file=sys.stderr, flush=True)
+
+
 def run_in_subprocess(job: dict, timeout: float | None = None):
-    """Run one job in a fresh ``pipeline.worker`` process and return its result."""
+    """Run one job in a fresh ``python -m pipeline.worker`` process and return its result."""
     env = dict(os.environ)
     env["PYTHONPATH"] = _project_root() + os.pathsep + env.get("PYTHONPATH", "")
     env.setdefault("OMP_NUM_THREADS", "1")
@@ -64,32 +138,72 @@ def n_workers(n_jobs: int) -> int:
     return os.cpu_count() or 1 if n_jobs == -1 else max(1, n_jobs)
 
 
-def run_chunks(jobs: list[dict], resources, desc: str, unit_counts=None, timeout=None):
+def run_chunks(jobs, resources, desc: str, unit_counts=None, timeout=None, total=None):
     """Yield the result of every job, in order, running them on ``resources``' backend.
 
-    ``unit_counts`` gives the progress increment of each job (for instance its
-    number of pairs); the bar counts jobs when it is not given.
+    ``jobs`` may be a lazy iterable: at most two jobs per worker are in flight,
+    so memory does not grow with the number of chunks.  ``unit_counts`` gives
+    each job's progress increment (say, its pairs), or a job may carry it as
+    ``job["units"]``; ``total`` is the bar's length when ``jobs`` has no len().
     """
-    counts = unit_counts or [1] * len(jobs)
-    bar = progress(total=sum(counts), desc=desc)
+    if unit_counts is not None:
+        jobs = [dict(j, units=n) for j, n in zip(jobs, unit_counts)]
+    if total is None:
+        total = sum(j.get("units", 1) for j in jobs)
+    bar = progress(total=total, desc=desc)
+    workers = n_workers(resources.n_jobs)
     try:
-        if resources.backend == "sequential" or n_workers(resources.n_jobs) == 1 or len(jobs) == 1:
-            for job, n in zip(jobs, counts):
-                result = run_in_subprocess(job, timeout)
-                bar.update(n)
+        if resources.backend == "sequential" or (workers == 1 and resources.backend == "local"):
+            for job in jobs:
+                result = run_with_retry(job, timeout)
+                bar.update(job.get("units", 1))
                 yield result
+            return
+        if resources.backend == "local":
+            yield from _run_threads(jobs, workers, timeout, bar)
             return
         from joblib import Parallel, delayed
 
-        backend_ctx = _backend(resources)
-        with backend_ctx:
-            par = Parallel(n_jobs=n_workers(resources.n_jobs), return_as="generator")
-            results = par(delayed(run_in_subprocess)(job, timeout) for job in jobs)
-            for result, n in zip(results, counts):
-                bar.update(n)
+        with _backend(resources):
+            par = Parallel(n_jobs=workers, return_as="generator", pre_dispatch="2*n_jobs")
+            pending = []
+
+            def feed():
+                for job in jobs:
+                    pending.append(job.get("units", 1))
+                    yield delayed(run_with_retry)(job, timeout, 1, True)
+
+            for result in par(feed()):
+                bar.update(pending.pop(0))
                 yield result
     finally:
         bar.close()
+
+
+def _run_threads(jobs, workers: int, timeout, bar):
+    """Threads that each drive one forked worker process at a time; results in order."""
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    window = deque()
+    it = iter(jobs)
+    with ThreadPoolExecutor(workers) as pool:
+        try:
+            for job in it:
+                window.append((pool.submit(run_with_retry, job, timeout), job.get("units", 1)))
+                if len(window) >= 2 * workers:
+                    fut, n = window.popleft()
+                    result = fut.result()
+                    bar.update(n)
+                    yield result
+            while window:
+                fut, n = window.popleft()
+                result = fut.result()
+                bar.update(n)
+                yield result
+        finally:
+            for fut, _ in window:
+                fut.cancel()
 
 
 def _backend(resources):
@@ -97,9 +211,6 @@ def _backend(resources):
 
     from joblib import parallel_backend
 
-    if resources.backend == "threading":
-        # threads suffice to drive the worker processes, and start instantly
-        return parallel_backend("threading", n_jobs=n_workers(resources.n_jobs))
     if resources.backend == "dask":
         try:
             from dask.distributed import Client

@@ -21,7 +21,7 @@ from .errors import ParamsError
 PLANNERS = ("RRT", "RRTConnect", "RRTstar")
 SMOOTH_STEPS = ("reduce_vertices", "partial_shortcut", "rope_shortcut", "collapse_close_vertices",
                 "bspline", "simplify_max")
-BACKENDS = ("loky", "threading", "dask", "ray", "sequential")
+BACKENDS = ("local", "loky", "dask", "ray", "sequential")
 
 
 def spec(default, *, kind, lo=None, hi=None, choices=None, doc=""):
@@ -93,7 +93,7 @@ class EvaluateParams:
 @dataclass(frozen=True)
 class Resources:
     n_jobs: int = spec(2, kind=int, lo=-1, doc="worker processes; -1: all cores")
-    backend: str = spec("loky", kind=str, choices=BACKENDS)
+    backend: str = spec("local", kind=str, choices=BACKENDS)
     address: str = spec("", kind=str, doc="scheduler address for the dask backend")
 
 

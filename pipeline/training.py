@@ -13,22 +13,15 @@ from . import artifacts as art
 from . import paths
 from .env import Environment, load_env
 from .errors import ParamsError
+from .hashing import md5_file
 from .nets import TrainConfig, train_batched
-from .parallel import derive_seed
+from .seeds import derive_seed
 from .params import Params
 from .recall import CARD_VERSION
 
 
 def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
-
-
-def file_md5(path) -> str:
-    h = hashlib.md5()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def split_pairs(pair_ids: np.ndarray, n_test: int, val_fraction: float, seed: int):
@@ -101,7 +94,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                       seed=derive_seed(params.seed, "train"))
     model, curves, info = train_batched(xn[:, tr], yn[:, tr], xn[:, va], yn[:, va], cfg)
     save_model(root / paths.MODEL_DIR, model, curves, info, env, depth, params,
-               dataset_md5=file_md5(root / paths.MIDPOINTS),
+               dataset_md5=md5_file(root / paths.MIDPOINTS),
                split={"n_train": len(train_ids), "n_val": len(val_ids), "n_test": len(test_ids),
                       "test_pair_ids": test_ids.tolist()})
     art.write_json(root / paths.TRAIN_TIMING, {

@@ -50,5 +50,5 @@ evaluate:
 # How to run, not what to compute: no stage depends on these.
 resources:
   n_jobs: 2
-  backend: loky        # loky (local processes), threading, dask (set address), ray, sequential
+  backend: local       # local (fork server), loky, dask (set address), ray, sequential
   address: ""

@@ -108,7 +108,7 @@ def test_outputs_identical_for_one_and_two_workers_and_reruns(ws2d):
     ws2d.write_params("data/envs/tiny2d.yaml", resources={"n_jobs": 1})
     run_dataset(ws2d)
     assert {o: md5(ws2d.file(o)) for o in outs} == first
-    ws2d.write_params("data/envs/tiny2d.yaml", resources={"n_jobs": 2, "backend": "threading"})
+    ws2d.write_params("data/envs/tiny2d.yaml", resources={"n_jobs": 2, "backend": "loky"})
     run_dataset(ws2d)
     assert {o: md5(ws2d.file(o)) for o in outs} == first
 

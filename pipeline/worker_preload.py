@@ -1,0 +1,9 @@
+"""Imported once by the fork server, so every forked worker starts with OMPL loaded.
+
+Importing OMPL creates no RNG: the seed is still set first thing in each child
+(see :func:`pipeline.worker.run_job`).  A test compares 1 and 2 workers.
+"""
+
+from ompl import base, geometric, util  # noqa: F401
+
+from . import env, geometry, planning, worker  # noqa: F401
