@@ -27,7 +27,7 @@ from pipeline.params import PlanParams, Resources  # noqa: E402
 from pipeline.planning import Planner  # noqa: E402
 
 
-def plan_rate(env, starts, goals, p: PlanParams, workers: int) -> tuple[float, int]:
+def plan_rate(env, starts, goals, p: PlanParams, workers: int, resources=None) -> tuple[float, int]:
     jobs = []
     for c, lo in enumerate(range(0, len(starts), p.chunk_size)):
         items = [(lo + i, s.tolist(), g.tolist())
@@ -36,7 +36,7 @@ def plan_rate(env, starts, goals, p: PlanParams, workers: int) -> tuple[float, i
                      "planner": _planner_kwargs(p), "restarts": p.restarts, "items": items, "chunk": c})
     t0 = time.perf_counter()
     checks = 0
-    for rows in run_chunks(jobs, Resources(n_jobs=workers), f"{workers} worker(s)"):
+    for rows in run_chunks(jobs, resources or Resources(n_jobs=workers), f"{workers} worker(s)"):
         checks += sum(r[4] for r in rows)
     return len(starts) / (time.perf_counter() - t0), checks
 
@@ -46,6 +46,7 @@ def main() -> None:
     ap.add_argument("--env", default="data/envs/paper2d.yaml")
     ap.add_argument("--pairs", type=int, default=400)
     ap.add_argument("--restarts", type=int, default=8)
+    ap.add_argument("--no-dask", action="store_true", help="skip the dask.distributed run")
     args = ap.parse_args()
     env = load_env(args.env)
     starts, goals, _ = sample_endpoints(env, args.pairs, seed=1, max_redraws=100)
@@ -57,6 +58,18 @@ def main() -> None:
     print(f"planning throughput: 1 worker {r1:8.1f} pairs/s")
     print(f"planning throughput: 2 workers {r2:7.1f} pairs/s   (x{r2 / r1:.2f})")
     print(f"motion checks per pair: {checks / len(starts):.0f}")
+    if not args.no_dask:
+        try:
+            from distributed import LocalCluster
+        except ImportError:
+            print("dask: not installed (pip install -e '.[dask]')")
+        else:
+            with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                              dashboard_address=None) as cluster:
+                rd, _ = plan_rate(env, starts, goals, p, 2,
+                                  Resources(n_jobs=2, backend="dask", address=cluster.scheduler_address))
+            print(f"planning throughput: dask, 2 workers on loopback {rd:7.1f} pairs/s   "
+                  f"(x{rd / r2:.2f} of local 2 workers)")
 
     pl = Planner(env)
     rng = np.random.default_rng(0)

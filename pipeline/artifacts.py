@@ -175,13 +175,22 @@ def decode_metadata(raw: dict | None) -> dict:
 
 
 class ParquetSink:
-    """Streamed, atomic Parquet writer: append tables as row groups, commit on close."""
+    """Streamed, atomic Parquet writer: append tables, commit on close.
 
-    def __init__(self, target, schema: pa.Schema, metadata: dict):
+    Appended tables are coalesced into row groups of about ``row_group_rows``
+    rows, so memory stays bounded by one row group however large the file, and
+    readers do not pay for thousands of tiny groups.  The grouping depends only
+    on the rows written, so the bytes are reproducible.
+    """
+
+    def __init__(self, target, schema: pa.Schema, metadata: dict, row_group_rows: int = 8192):
         self.target = Path(target)
         self.schema = schema.with_metadata(metadata)
+        self.row_group_rows = row_group_rows
         self._ctx = atomic_path(self.target)
         self._writer = None
+        self._buffer: list[pa.Table] = []
+        self._buffered = 0
 
     def __enter__(self):
         self._tmp = self._ctx.__enter__()
@@ -190,12 +199,33 @@ class ParquetSink:
         return self
 
     def write(self, table: pa.Table) -> None:
-        if table.num_rows:
-            self._writer.write_table(table.cast(self.schema.remove_metadata())
-                                     .replace_schema_metadata(self.schema.metadata))
+        if not table.num_rows:
+            return
+        self._buffer.append(table.cast(self.schema.remove_metadata()))
+        self._buffered += table.num_rows
+        if self._buffered >= self.row_group_rows:
+            self._flush(whole_groups_only=True)
+
+    def _flush(self, whole_groups_only: bool = False) -> None:
+        if not self._buffered:
+            return
+        whole = pa.concat_tables(self._buffer).combine_chunks()
+        size, off = self.row_group_rows, 0
+        while whole.num_rows - off >= size or (not whole_groups_only and off < whole.num_rows):
+            part = whole.slice(off, size)
+            self._writer.write_table(part.replace_schema_metadata(self.schema.metadata),
+                                     row_group_size=size)
+            off += part.num_rows
+        rest = whole.slice(off)
+        self._buffer = [rest] if rest.num_rows else []
+        self._buffered = rest.num_rows
 
     def __exit__(self, exc_type, exc, tb):
-        self._writer.close()
+        try:
+            if exc_type is None:
+                self._flush()
+        finally:
+            self._writer.close()
         return self._ctx.__exit__(exc_type, exc, tb)
 
 
