@@ -195,7 +195,7 @@ class ParquetSink:
     def __enter__(self):
         self._tmp = self._ctx.__enter__()
         self._writer = pq.ParquetWriter(self._tmp, self.schema, compression="zstd",
-                                        write_statistics=True)
+                                        write_statistics=True, write_page_checksum=True)
         return self
 
     def write(self, table: pa.Table) -> None:
@@ -252,11 +252,43 @@ def read_table(path, kind: str | None = None, env=None) -> tuple[pa.Table, dict]
     meta = read_metadata(p)
     check_metadata(p, meta, kind, env)
     try:
-        table = pq.read_table(p)
+        table = pq.read_table(p, page_checksum_verification=True)  # a flipped byte is caught
     except (pa.ArrowException, OSError) as exc:
         raise ArtifactError(f"{p}: cannot read its data ({_first_line(exc)}); the file is "
                             f"truncated or corrupted: rerun the stage that makes it") from None
     return table, meta
+
+
+class StreamedParquet:
+    """An artefact read row group by row group, with checksums verified and every
+    read failure turned into :class:`ArtifactError` naming the file."""
+
+    def __init__(self, path, kind: str | None = None, env=None):
+        self.path = Path(path)
+        self.meta = read_metadata(self.path)
+        check_metadata(self.path, self.meta, kind, env)
+        self._pf = self._guard(lambda: pq.ParquetFile(self.path, page_checksum_verification=True))
+
+    def _guard(self, fn):
+        try:
+            return fn()
+        except (pa.ArrowException, OSError) as exc:
+            raise ArtifactError(f"{self.path}: cannot read its data ({_first_line(exc)}); the file "
+                                f"is truncated or corrupted: rerun the stage that makes it") from None
+
+    @property
+    def num_row_groups(self) -> int:
+        return self._pf.num_row_groups
+
+    @property
+    def schema(self) -> pa.Schema:
+        return self._pf.schema_arrow
+
+    def row_group(self, i: int, columns=None) -> pa.Table:
+        return self._guard(lambda: self._pf.read_row_group(i, columns=columns))
+
+    def columns(self, columns) -> pa.Table:
+        return self._guard(lambda: self._pf.read(columns=columns))
 
 
 def check_metadata(path, meta: dict, kind: str | None, env) -> None:

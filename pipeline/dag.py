@@ -14,7 +14,7 @@ from pathlib import Path
 
 import yaml
 
-from .errors import DagError
+from .errors import DagError, InputError
 
 DVC_FILE = "dvc.yaml"
 PARAMS_FILE = "params.yaml"
@@ -250,7 +250,7 @@ def plan_order(dag: Dag, target: str | None, downstream: bool = False, single: b
     if target in (None, "all"):
         return order
     if target not in dag.stages:
-        raise DagError(f"unknown stage '{target}'; stages are: {', '.join(order)}")
+        raise InputError(f"unknown stage '{target}'; stages are: {', '.join(order)}")
     if single:
         return [target]
     wanted = {target}

@@ -201,7 +201,13 @@ def run_plan(params: Params, root: Path = Path(".")) -> dict:
     secs, status_counts, solved = [], {}, set()
     with art.ParquetSink(root / paths.PATHS_RAW, _raw_schema(env.dimension), meta) as sink:
         for c in range(n_chunks):
-            t = pq.read_table(part / f"chunk-{c:06d}.parquet")
+            chunk_file = part / f"chunk-{c:06d}.parquet"
+            try:
+                t = pq.read_table(chunk_file, page_checksum_verification=True)
+            except (pa.ArrowException, OSError) as exc:
+                chunk_file.unlink(missing_ok=True)  # the next run plans this chunk again
+                raise art.ArtifactError(f"{chunk_file}: a finished chunk is unreadable ({exc}); it "
+                                        f"was removed, rerun `pipeline run plan` to redo it") from None
             secs.extend(t.column("seconds").to_pylist())
             sink.write(t.drop_columns(["seconds"]))
             for pid, status in zip(t.column("pair_id").to_pylist(), t.column("status").to_pylist()):
@@ -245,17 +251,9 @@ def outlier_mask(lengths: np.ndarray, max_std: float) -> np.ndarray:
 
 def run_filter(params: Params, root: Path = Path(".")) -> dict:
     """Two passes: the length statistics from two columns, then row group by row group."""
-    import pyarrow.parquet as pq
-
     env = _env(params, root)
-    src = root / paths.PATHS_RAW
-    meta_in = art.read_metadata(src)
-    art.check_metadata(src, meta_in, "raw_paths", env)
-    try:
-        cols = pq.read_table(src, columns=["status", "length"])
-        pf = pq.ParquetFile(src)
-    except (pa.ArrowException, OSError) as exc:
-        raise art.ArtifactError(f"{src}: cannot read its data ({exc}); rerun `pipeline run plan`") from None
+    pf = art.StreamedParquet(root / paths.PATHS_RAW, "raw_paths", env)
+    cols = pf.columns(["status", "length"])
     solved_all = pc.equal(cols.column("status"), "exact").to_numpy(zero_copy_only=False)
     lengths_all = cols.column("length").to_numpy()
     ok = lengths_all[solved_all]
@@ -266,9 +264,9 @@ def run_filter(params: Params, root: Path = Path(".")) -> dict:
     stats_meta = {"length_mean": mean, "length_std": std, "max_std": max_std}
     meta = art.make_metadata("raw_paths", "filter", params.section_dict("filter"), env, params.seed,
                              stats_meta)
-    with art.ParquetSink(root / paths.PATHS_FILTERED, pf.schema_arrow.remove_metadata(), meta) as sink:
+    with art.ParquetSink(root / paths.PATHS_FILTERED, pf.schema.remove_metadata(), meta) as sink:
         for g in range(pf.num_row_groups):
-            t = pf.read_row_group(g)
+            t = pf.row_group(g)
             solved = pc.equal(t.column("status"), "exact").to_numpy(zero_copy_only=False)
             lengths = t.column("length").to_numpy()
             keep = solved & (np.abs(lengths - mean) <= max_std * std) if std > 0 else solved.copy()
@@ -305,16 +303,13 @@ def _smooth_schema(dim: int) -> pa.Schema:
                       ("states", art.path_type(dim))])
 
 
-def iter_pair_groups(path: Path, max_pairs: int):
+def iter_pair_groups(pf: "art.StreamedParquet", max_pairs: int):
     """Yield tables of whole pairs (all their rows), at most ``max_pairs`` pairs each,
     reading one row group at a time; rows of a pair must be contiguous, as every
     stage writes them."""
-    import pyarrow.parquet as pq
-
-    pf = pq.ParquetFile(path)
     carry = None
     for g in range(pf.num_row_groups):
-        t = pf.read_row_group(g)
+        t = pf.row_group(g)
         if carry is not None:
             t = pa.concat_tables([carry, t])
             carry = None
@@ -333,7 +328,7 @@ def iter_pair_groups(path: Path, max_pairs: int):
         yield carry
 
 
-def _smooth_jobs(env, params: Params, src: Path):
+def _smooth_jobs(env, params: Params, src: "art.StreamedParquet"):
     for c, t in enumerate(iter_pair_groups(src, params.plan.chunk_size)):
         items = [(int(i), int(r), s.tolist()) for i, r, s in
                  zip(t.column("pair_id").to_numpy(), t.column("restart").to_numpy(),
@@ -369,13 +364,10 @@ def _best_table(rows, raw_length: dict, dim: int, keep: str) -> pa.Table:
 
 def run_smooth(params: Params, root: Path = Path(".")) -> dict:
     """Smooth chunk by chunk of pairs (streamed in and out), keeping one path per pair."""
-    import pyarrow.parquet as pq
-
     env = _env(params, root)
-    src = root / paths.PATHS_FILTERED
-    art.check_metadata(src, art.read_metadata(src), "raw_paths", env)
+    src = art.StreamedParquet(root / paths.PATHS_FILTERED, "raw_paths", env)
     dim = env.dimension
-    n_pairs = len(pc.unique(pq.read_table(src, columns=["pair_id"]).column("pair_id")))
+    n_pairs = len(pc.unique(src.columns(["pair_id"]).column("pair_id")))
     raw_lengths: dict = {}
     n_out, len_sum, raw_sum, most = 0, 0.0, 0.0, 0
     jobs = _smooth_jobs(env, params, src)
@@ -461,19 +453,15 @@ def midpoint_table(pair_ids, paths_list, depth: int, dim: int) -> pa.Table:
 
 def run_midpoints(params: Params, root: Path = Path(".")) -> dict:
     """Streamed: one row group of midpoint rows per row group of smoothed paths."""
-    import pyarrow.parquet as pq
-
     env = _env(params, root)
-    src = root / paths.PATHS_SMOOTH
-    art.check_metadata(src, art.read_metadata(src), "smooth_paths", env)
+    pf = art.StreamedParquet(root / paths.PATHS_SMOOTH, "smooth_paths", env)
     depth = params.midpoints.depth
-    pf = pq.ParquetFile(src)
     n = 0
     meta = art.make_metadata("midpoints", "midpoints", params.section_dict("midpoints"), env,
                              params.seed, {"depth": depth, "networks": 2**depth - 1})
     with art.ParquetSink(root / paths.MIDPOINTS, _mid_schema(env.dimension), meta) as sink:
         for g in range(pf.num_row_groups):
-            t = pf.read_row_group(g, columns=["pair_id", "states"])
+            t = pf.row_group(g, columns=["pair_id", "states"])
             sink.write(midpoint_table(t.column("pair_id").to_numpy(), art.column_paths(t, "states"),
                                       depth, env.dimension))
             n += len(t)

@@ -74,6 +74,7 @@ def workspace_lock(root: Path):
 def _stage_env(verbose: bool) -> dict:
     env = dict(os.environ)
     env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    env["PIPELINE_UNDER_RUNNER"] = "1"  # the runner reports interrupts, in one line
     if verbose:
         env["PIPELINE_VERBOSE"] = "1"
     return env
@@ -93,11 +94,35 @@ def run_stage_cmd(dag: Dag, name: str, verbose: bool = False) -> float:
         except subprocess.TimeoutExpired:
             proc.kill()
         raise
+    if rc == 128 + signal.SIGINT:
+        raise KeyboardInterrupt
     if rc != 0:
         how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
-        raise StageFailed(f"stage '{name}' failed ({how}); its outputs were not recorded in "
+        exc = StageFailed(f"stage '{name}' failed ({how}); its outputs were not recorded in "
                           f"dvc.lock. Fix the problem above and rerun `pipeline run {name}`.")
+        if rc in _PASSED_THROUGH:
+            exc.exit_code = rc  # a bad environment, params or artefact keeps its own exit code
+        raise exc
     return time.monotonic() - t0
+
+
+def _passed_through() -> set[int]:
+    from . import errors
+
+    return {cls.exit_code for cls in vars(errors).values()
+            if isinstance(cls, type) and issubclass(cls, errors.PipelineError)} - {1}
+
+
+_PASSED_THROUGH = _passed_through()
+
+
+def preflight(root: Path) -> None:
+    """Check params.yaml and the environment file before any stage runs."""
+    from .env import load_env
+    from .params import load_params
+
+    params = load_params(Path(root) / "params.yaml")
+    load_env(Path(root) / params.env)
 
 
 class Runner:
@@ -142,6 +167,7 @@ class Runner:
 
     def run(self, target="all", *, downstream=False, single=False, force=False, dry=False):
         names = plan_order(self.dag, target, downstream=downstream, single=single)
+        preflight(self.root)
         results: list[StageResult] = []
         with workspace_lock(self.root) if not dry else contextlib.nullcontext():
             if force and not dry:

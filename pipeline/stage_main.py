@@ -28,5 +28,7 @@ def stage_main(name: str, func) -> None:
         print(f"error: stage {name}: {exc}", file=sys.stderr)
         sys.exit(exc.exit_code)
     except KeyboardInterrupt:
-        print(f"interrupted: stage {name} stopped; its outputs were not replaced", file=sys.stderr)
+        if os.environ.get("PIPELINE_UNDER_RUNNER") != "1":
+            print(f"interrupted: stage {name} stopped; its outputs were not replaced",
+                  file=sys.stderr)
         sys.exit(128 + signal.SIGINT)

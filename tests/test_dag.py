@@ -11,7 +11,7 @@ import yaml
 
 from conftest import ROOT
 from pipeline.dag import load_dag, parse_dag, plan_order, topo_order
-from pipeline.errors import DagError
+from pipeline.errors import DagError, InputError
 
 PARAMS = {"env": "data/envs/x.yaml", "seed": 1, "a": {"k": 2}, "b": {"k": 3}}
 
@@ -84,7 +84,7 @@ def test_unknown_stage_key_and_param(tmp_path):
 
 def test_unknown_target(tmp_path):
     d = dag(copy.deepcopy(CHAIN), tmp_path)
-    with pytest.raises(DagError, match="unknown stage 'four'; stages are: one, two, three, side"):
+    with pytest.raises(InputError, match="unknown stage 'four'; stages are: one, two, three, side"):
         plan_order(d, "four")
 
 

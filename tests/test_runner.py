@@ -224,11 +224,11 @@ def test_a_corrupted_output_is_restored_from_the_cache(ws2d):
 def test_failed_stage_stops_the_run_and_skips_its_dependents(ws2d):
     ws2d.cli("run", "plan", check=True)
     dvc = yaml.safe_load(ws2d.file("dvc.yaml").read_text())
-    dvc["stages"]["filter"]["cmd"] = "python -m stages.filter && exit 3"
+    dvc["stages"]["filter"]["cmd"] = "python -m stages.filter && exit 1"
     ws2d.file("dvc.yaml").write_text(yaml.safe_dump(dvc, sort_keys=False))
     out = ws2d.cli("run", "midpoints")
     assert out.returncode == 8
-    assert "stage 'filter' failed (exit code 3)" in out.stderr
+    assert "stage 'filter' failed (exit code 1)" in out.stderr
     assert "Skipped stage 'smooth': an upstream stage failed" in out.stdout
     stages = lock(ws2d)["stages"]
     assert "plan" in stages and "filter" not in stages  # finished stages keep their entries
