@@ -224,8 +224,11 @@ class ParquetSink:
         try:
             if exc_type is None:
                 self._flush()
-        finally:
             self._writer.close()
+        except BaseException as err:  # a full disk shows up here too: keep the old version
+            with contextlib.suppress(BaseException):
+                self._writer.close()
+            return self._ctx.__exit__(type(err), err, err.__traceback__)
         return self._ctx.__exit__(exc_type, exc, tb)
 
 

@@ -67,3 +67,9 @@ class InputError(PipelineError):
     """A bad value on the command line (for instance a recall point in an obstacle)."""
 
     exit_code = 2
+
+
+class WorkerCrashed(PipelineError):
+    """A worker process died (a crash inside OMPL, a kill, or lost memory)."""
+
+    exit_code = 10

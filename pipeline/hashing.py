@@ -111,10 +111,15 @@ class Hasher:
         return self.file(rel)
 
     def save(self) -> None:
+        """Persist the hash cache; it is only a cache, so a read-only or full disk is no error."""
         if not self._dirty:
             return
-        self._path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self._path.with_name(f".hashes.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(self._cache))
-        os.replace(tmp, self._path)
+        try:
+            self._path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(self._cache))
+            os.replace(tmp, self._path)
+        except OSError:
+            tmp.unlink(missing_ok=True)
+            return
         self._dirty = False

@@ -24,14 +24,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from .errors import PipelineError
+from .errors import PipelineError, WorkerCrashed
 from .progress import progress
-
-
-class WorkerCrashed(PipelineError):
-    """A worker process died (a crash inside OMPL, a kill, or lost memory)."""
-
-    exit_code = 10
 
 
 def _project_root() -> str:

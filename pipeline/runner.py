@@ -24,7 +24,7 @@ from pathlib import Path
 
 from .cache import Cache
 from .dag import Dag, plan_order, topo_order
-from .errors import RunLocked, StageFailed
+from .errors import ArtifactError, RunLocked, StageFailed
 from .hashing import STATE_DIR, Hasher
 from .imports import drop_imports, superseded, valid_imports
 from .lockfile import current_entry, info_of, lock_text, read_lock, stage_status, write_lock
@@ -137,6 +137,15 @@ class Runner:
 
     def _record(self, name: str) -> dict:
         """Hash the stage's outputs, cache them, and write its lock entry."""
+        try:
+            return self._record_unguarded(name)
+        except OSError as exc:
+            raise ArtifactError(f"stage '{name}' finished, but recording it failed "
+                                f"({exc.strerror or exc}: {exc.filename or ''}); it stays stale in "
+                                f"dvc.lock. Free space or fix permissions, then rerun "
+                                f"`pipeline run {name}`") from None
+
+    def _record_unguarded(self, name: str) -> dict:
         stage = self.dag.stages[name]
         entry = current_entry(self.dag, stage, self.hasher)
         for out in entry["outs"]:
@@ -201,7 +210,7 @@ class Runner:
                 try:
                     secs = run_stage_cmd(self.dag, name, self.verbose)
                     self._record(name)
-                except StageFailed as exc:
+                except (StageFailed, ArtifactError) as exc:
                     results.append(StageResult(name, "failed", detail=str(exc)))
                     for rest in names[i + 1:]:
                         self.echo(f"Skipped stage '{rest}': an upstream stage failed")

@@ -7,3 +7,10 @@ Importing OMPL creates no RNG: the seed is still set first thing in each child
 from ompl import base, geometric, util  # noqa: F401
 
 from . import env, geometry, planning, worker  # noqa: F401
+
+# Ctrl-C reaches the whole process group.  Workers ignore it from birth (the fork
+# server passes its handlers to the children it forks): the stage process alone
+# reports it, once, and its exit ends the daemonic workers.
+import signal  # noqa: E402
+
+signal.signal(signal.SIGINT, signal.SIG_IGN)
