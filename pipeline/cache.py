@@ -46,34 +46,26 @@ class Cache:
     def manifest(self, md5: str) -> list[dict]:
         return json.loads(self.object_path(md5).read_text())
 
-    def _put(self, src: Path, md5: str) -> None:
+    def _put(self, md5: str, write) -> None:
+        """Store an object once: ``write(tmp)`` fills a temporary file, renamed into place."""
         dst = self.object_path(md5)
         if dst.is_file():
             return
         dst.parent.mkdir(parents=True, exist_ok=True)
         tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, dst)
-
-    def _put_bytes(self, data: bytes, md5: str) -> None:
-        dst = self.object_path(md5)
-        if dst.is_file():
-            return
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-        tmp.write_bytes(data)
+        write(tmp)
         os.replace(tmp, dst)
 
     def store(self, rel: str, info: HashInfo, entries: list[dict] | None = None) -> None:
         """Put the workspace's ``rel`` (hashed as ``info``) into the cache."""
         src = self.root / rel
         if not info.is_dir:
-            self._put(src, info.md5)
+            self._put(info.md5, lambda tmp: shutil.copyfile(src, tmp))
             return
         for e in entries:
-            self._put(src / e["relpath"], e["md5"])
+            self._put(e["md5"], lambda tmp, f=src / e["relpath"]: shutil.copyfile(f, tmp))
         manifest = dir_manifest([{"md5": e["md5"], "relpath": e["relpath"]} for e in entries])
-        self._put_bytes(manifest.encode(), info.md5)
+        self._put(info.md5, lambda tmp: tmp.write_bytes(manifest.encode()))
 
     def read(self, md5: str) -> bytes:
         return self.object_path(md5).read_bytes()

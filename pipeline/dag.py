@@ -34,10 +34,6 @@ class Stage:
     outs: tuple[str, ...] = ()  # outs + metrics + plots: everything the stage writes
     uncached: tuple[str, ...] = ()  # outputs declared with cache: false
 
-    @property
-    def all_outs(self) -> tuple[str, ...]:
-        return self.outs
-
 
 @dataclass
 class Dag:

@@ -121,30 +121,28 @@ def stage_status(dag: Dag, stage: Stage, locked: dict | None, hasher: Hasher) ->
     if locked.get("cmd") != stage.cmd:
         st.reasons.append(f"command changed: {locked.get('cmd')!r} -> {stage.cmd!r}")
     now = current_entry(dag, stage, hasher)
-    old_deps, new_deps = _by_path(locked.get("deps")), _by_path(now.get("deps"))
-    for path in sorted(set(old_deps) | set(new_deps)):
-        if path not in old_deps:
-            st.reasons.append(f"new dependency: {path}")
-        elif path not in new_deps:
-            st.reasons.append(f"dependency no longer listed: {path}")
-        elif "md5" not in new_deps[path]:
-            st.reasons.append(f"dependency deleted: {path}")
-        elif new_deps[path]["md5"] != old_deps[path].get("md5"):
-            st.reasons.append(f"dependency modified: {path}")
+    st.reasons += _entry_changes(locked.get("deps"), now.get("deps"), "dependency", "deleted")
     old_p = (locked.get("params") or {}).get(PARAMS_FILE, {})
     new_p = (now.get("params") or {}).get(PARAMS_FILE, {})
     st.reasons += _param_changes(old_p, new_p)
-    old_o, new_o = _by_path(locked.get("outs")), _by_path(now.get("outs"))
-    for path in sorted(set(old_o) | set(new_o)):
-        if path not in old_o:
-            st.reasons.append(f"new output: {path}")
-        elif path not in new_o:
-            st.reasons.append(f"output no longer listed: {path}")
-        elif "md5" not in new_o[path]:
-            st.reasons.append(f"output missing: {path}")
-        elif new_o[path]["md5"] != old_o[path].get("md5"):
-            st.reasons.append(f"output modified: {path}")
+    st.reasons += _entry_changes(locked.get("outs"), now.get("outs"), "output", "missing")
     return st
+
+
+def _entry_changes(old_entries, new_entries, noun: str, gone: str) -> list[str]:
+    """Reasons from comparing locked deps (or outs) with the workspace's, path by path."""
+    old, new = _by_path(old_entries), _by_path(new_entries)
+    out = []
+    for path in sorted(set(old) | set(new)):
+        if path not in old:
+            out.append(f"new {noun}: {path}")
+        elif path not in new:
+            out.append(f"{noun} no longer listed: {path}")
+        elif "md5" not in new[path]:
+            out.append(f"{noun} {gone}: {path}")
+        elif new[path]["md5"] != old[path].get("md5"):
+            out.append(f"{noun} modified: {path}")
+    return out
 
 
 def info_of(entry: dict) -> HashInfo:

@@ -211,15 +211,3 @@ def load_params(path="params.yaml") -> Params:
     except yaml.YAMLError as exc:
         raise ParamsError(f"{p}: malformed YAML: {str(exc).splitlines()[0]}") from None
     return parse_params(doc, str(p))
-
-
-def flat_params(doc: dict, prefix: str = "") -> dict:
-    """Flatten a nested mapping to dotted keys, as DVC stores params in dvc.lock."""
-    out = {}
-    for k, v in doc.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(flat_params(v, key + "."))
-        else:
-            out[key] = v
-    return out

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,6 +55,7 @@ class Model:
         self._levels = [(self._fold_norm(nets), ia, ib, it) for nets, ia, ib, it in self._plan]
         self._single = [self._fuse_level(ws, ia, ib, it) for ws, ia, ib, it in self._levels]
         self._stacked = [(self._stack_level(ws), ia, ib, it) for ws, ia, ib, it in self._levels]
+        self._tls = threading.local()
 
     def _fold_norm(self, nets):
         """The level's stacked layers, in raw coordinates: normalisation folded into them.
@@ -180,20 +182,35 @@ class Model:
             mats.append(m)
         return mats
 
+    def _buffers(self):
+        """Per-thread scratch for :meth:`recall_one`, allocated once: fixed addresses keep
+        its timing steady (fresh temporaries made it swing between 23 and 40 us)."""
+        bufs = getattr(self._tls, "bufs", None)
+        if bufs is None:
+            n_v = (2**self.depth + 1) * self.dim + 1
+            bufs = (np.zeros(n_v, dtype=np.float32),
+                    [[np.empty(m.shape[1], dtype=np.float32) for m in mats] for mats in self._single])
+            self._tls.bufs = bufs
+        return bufs
+
     def recall_one(self, start, goal) -> np.ndarray:
         """One path, (2^d + 1, dim), with as few numpy calls as possible."""
         dim = self.dim
-        v = np.zeros((2**self.depth + 1) * dim + 1, dtype=np.float32)
+        v, outs = self._buffers()
+        v[:] = 0.0
         v[:dim] = start
         v[-1 - dim:-1] = goal
         v[-1] = 1.0
-        for mats in self._single:
+        for mats, bufs in zip(self._single, outs):
             h = v
-            for m in mats[:-1]:
-                h = np.dot(h, m)
-                np.maximum(h, 0, out=h)
-            v += np.dot(h, mats[-1])
-        return v[:-1].reshape(-1, dim)
+            last = len(mats) - 1
+            for i, (m, out) in enumerate(zip(mats, bufs)):
+                np.dot(h, m, out=out)
+                if i < last:
+                    np.maximum(out, 0, out=out)
+                h = out
+            v += h
+        return v[:-1].reshape(-1, dim).copy()
 
     # -- checked entry point for users -----------------------------------
     def recall_checked(self, start, goal) -> np.ndarray:

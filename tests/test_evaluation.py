@@ -87,6 +87,7 @@ def test_mcap_messages_validate_against_their_schema(tmp_path):
 def test_run_all_end_to_end(request, fixture):
     ws = request.getfixturevalue(fixture)
     proc = ws.cli("run", "all", check=True)
+    assert "nanobind" not in proc.stderr and "Traceback" not in proc.stderr  # no noise at exit
     for stage in ("sample", "plan", "filter", "smooth", "midpoints", "train", "evaluate"):
         assert f"Running stage '{stage}'" in proc.stdout
     metrics = json.loads(ws.file(paths.EVAL_METRICS).read_text())
