@@ -160,9 +160,9 @@ def run_plan(params: Params, root: Path = Path(".")) -> dict:
     Each finished chunk is written at once to ``.pipeline/partial/plan/<key>/``
     (with its wall-clock times, which stay out of the dataset).  A run that is
     interrupted (Ctrl-C, SIGKILL, a lost worker) resumes from the finished
-    chunks; the artefact is then assembled from the chunk files in order, one
-    row group per chunk, so it is identical to an uninterrupted run and memory
-    does not grow with the number of pairs.
+    chunks; the artefact is then assembled from the chunk files in order, so it
+    is identical to an uninterrupted run, and memory does not grow with the
+    number of pairs.
     """
     import shutil
 
@@ -196,7 +196,7 @@ def run_plan(params: Params, root: Path = Path(".")) -> dict:
         t = _raw_rows_table(rows, env.dimension)
         t = t.append_column("seconds", pa.array([r[5] for r in rows], pa.float64()))
         art.write_table(part / f"chunk-{chunk:06d}.parquet", t.cast(schema), {})
-    # assemble the artefact from the chunks, in order, one row group each
+    # assemble the artefact from the chunks, in order (the sink makes the row groups)
     meta = art.make_metadata("raw_paths", "plan", params.section_dict("plan"), env, params.seed)
     secs, status_counts, solved = [], {}, set()
     with art.ParquetSink(root / paths.PATHS_RAW, _raw_schema(env.dimension), meta) as sink:
@@ -208,13 +208,13 @@ def run_plan(params: Params, root: Path = Path(".")) -> dict:
                 chunk_file.unlink(missing_ok=True)  # the next run plans this chunk again
                 raise art.ArtifactError(f"{chunk_file}: a finished chunk is unreadable ({exc}); it "
                                         f"was removed, rerun `pipeline run plan` to redo it") from None
-            secs.extend(t.column("seconds").to_pylist())
+            secs.append(t.column("seconds").to_numpy())
             sink.write(t.drop_columns(["seconds"]))
             for pid, status in zip(t.column("pair_id").to_pylist(), t.column("status").to_pylist()):
                 status_counts[status] = status_counts.get(status, 0) + 1
                 if status == "exact":
                     solved.add(pid)
-    secs = np.asarray(secs)
+    secs = np.concatenate(secs) if secs else np.zeros(0)
     unsolved = sorted(set(pair_ids.tolist()) - solved)
     report = {
         "environment": env.name, "planner": p.planner, "restarts": p.restarts,

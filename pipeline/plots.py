@@ -164,7 +164,9 @@ def midpoints_plot(target: Path, env, true_pts: np.ndarray, recalled_pts: np.nda
         ax.tick_params(labelsize=7)
     for j in range(k, rows * cols):
         axes[j // cols][j % cols].axis("off")
-    axes[0][0].legend(fontsize=7, loc="lower left")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=len(labels), frameon=False,
+               bbox_to_anchor=(0.5, -0.02))
     fig.suptitle("Recalled midpoints against true ones (test pairs, teacher-forced inputs"
                  + (", x-y view" if env.dimension == 3 else "") + ")", fontsize=10)
     _save(fig, target)
