@@ -25,7 +25,7 @@ from .cache import Cache
 from .dag import PARAMS_FILE, Dag, topo_order
 from .errors import ArtifactError, PipelineError
 from .hashing import Hasher
-from .lockfile import current_entry, read_lock
+from .lockfile import current_entry
 from .runner import HISTORY
 
 

@@ -95,6 +95,18 @@ class Workspace:
         return self.path / rel
 
 
+def wait_for(pred, timeout: float = 120, step: float = 0.02) -> bool:
+    """Poll ``pred`` until it holds or ``timeout`` seconds pass."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(step)
+    return False
+
+
 def make_workspace(tmp_path: Path) -> Workspace:
     ws = tmp_path / "ws"
     ws.mkdir()

@@ -313,20 +313,30 @@ def _killer(root_pid, stop, limit):
     return killed
 
 
-def test_a_killed_worker_is_retried_and_nothing_is_lost(ws):
+def _sample_200(ws):
     ws.write_params("data/envs/tiny2d.yaml", sample={"n_pairs": 200}, plan={"restarts": 4})
     ws.cli("run", "sample", check=True)
+
+
+def _plan_while_killing(ws, limit: int):
+    """Run the plan stage while killing up to ``limit`` of its worker processes."""
     proc = subprocess.Popen([*PIPELINE, "run", "plan"], cwd=ws.path, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     stop = threading.Event()
     killed = []
-    t = threading.Thread(target=lambda: killed.extend(_killer(proc.pid, stop, 1)))
+    t = threading.Thread(target=lambda: killed.extend(_killer(proc.pid, stop, limit)))
     t.start()
-    out, err = proc.communicate(timeout=300)
+    _, err = proc.communicate(timeout=300)
     stop.set()
     t.join()
+    return proc.returncode, err, killed
+
+
+def test_a_killed_worker_is_retried_and_nothing_is_lost(ws):
+    _sample_200(ws)
+    rc, err, killed = _plan_while_killing(ws, 1)
     assert killed, "no worker was seen to kill"
-    assert proc.returncode == 0, err
+    assert rc == 0, err
     assert "died (killed by signal 9)" in err and "retrying the chunk" in err
     table, _ = art.read_table(ws.file(paths.PATHS_RAW), "raw_paths")
     assert sorted(set(table.column("pair_id").to_pylist())) == list(range(200))
@@ -334,19 +344,11 @@ def test_a_killed_worker_is_retried_and_nothing_is_lost(ws):
 
 
 def test_workers_that_keep_dying_fail_the_stage_naming_the_pairs(ws):
-    ws.write_params("data/envs/tiny2d.yaml", sample={"n_pairs": 200}, plan={"restarts": 4})
-    ws.cli("run", "sample", check=True)
+    _sample_200(ws)
     before = ws.file(paths.PATHS_RAW).read_bytes()
     lock_before = ws.file("dvc.lock").read_text()
-    proc = subprocess.Popen([*PIPELINE, "run", "plan"], cwd=ws.path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    stop = threading.Event()
-    t = threading.Thread(target=_killer, args=(proc.pid, stop, 10_000))
-    t.start()
-    out, err = proc.communicate(timeout=300)
-    stop.set()
-    t.join()
-    assert proc.returncode == 10, err
+    rc, err, _ = _plan_while_killing(ws, 10_000)
+    assert rc == 10, err
     assert "were lost" in err and "pairs " in err and "Traceback" not in err
     assert ws.file(paths.PATHS_RAW).read_bytes() == before  # nothing reported as solved
     assert ws.file("dvc.lock").read_text() == lock_before

@@ -7,9 +7,8 @@ import hashlib
 import os
 import signal
 import subprocess
-import time
 
-from conftest import PIPELINE
+from conftest import PIPELINE, wait_for
 from pipeline import paths
 
 
@@ -31,9 +30,7 @@ def test_killed_plan_resumes_and_matches_an_uninterrupted_run(ws2d):
     ws2d.cli("run", "sample", "--force", check=True)
     proc = subprocess.Popen([*PIPELINE, "run", "plan", "--single", "--force"], cwd=ws2d.path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    deadline = time.monotonic() + 120
-    while len(_partial_chunks(ws2d)) < 5 and time.monotonic() < deadline:
-        time.sleep(0.02)
+    wait_for(lambda: len(_partial_chunks(ws2d)) >= 5)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     finished = len(_partial_chunks(ws2d))
@@ -50,9 +47,7 @@ def test_ctrl_c_exits_130_keeps_chunks_and_resumes(ws2d):
     ws2d.cli("run", "sample", check=True)
     proc = subprocess.Popen([*PIPELINE, "run", "plan"], cwd=ws2d.path, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.monotonic() + 120
-    while len(_partial_chunks(ws2d)) < 3 and time.monotonic() < deadline:
-        time.sleep(0.02)
+    wait_for(lambda: len(_partial_chunks(ws2d)) >= 3)
     os.killpg(proc.pid, signal.SIGINT)  # what a terminal sends to the whole foreground group
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err

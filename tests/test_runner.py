@@ -7,13 +7,11 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
-import pytest
 import yaml
 
-from conftest import PIPELINE, TINY_2D
+from conftest import PIPELINE, TINY_2D, wait_for
 from pipeline import paths
 from pipeline.hashing import Hasher
 
@@ -175,9 +173,7 @@ def test_second_run_refuses_while_the_first_holds_the_workspace(ws2d):
     ws2d.write_params("data/envs/tiny2d.yaml", sample={"n_pairs": 400}, plan={"restarts": 4})
     first = subprocess.Popen([*PIPELINE, "run", "plan"], cwd=ws2d.path, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 30
-    while not ws2d.file(".pipeline/run.lock").exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_for(lambda: ws2d.file(".pipeline/run.lock").exists(), timeout=30)
     time.sleep(0.5)
     second = ws2d.cli("run", "plan")
     first.communicate(timeout=300)
@@ -186,21 +182,12 @@ def test_second_run_refuses_while_the_first_holds_the_workspace(ws2d):
     assert "wait for it to finish" in second.stderr
 
 
-def _wait_for(pred, timeout=60):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
-
-
 def test_sigkill_mid_stage_leaves_it_stale_and_the_next_run_completes(ws2d):
     ws2d.write_params("data/envs/tiny2d.yaml", sample={"n_pairs": 600}, plan={"restarts": 4})
     ws2d.cli("run", "sample", check=True)
     proc = subprocess.Popen([*PIPELINE, "run", "midpoints"], cwd=ws2d.path, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, start_new_session=True)
-    assert _wait_for(lambda: any(p.name.startswith(".paths_raw") for p in ws2d.file("data").iterdir()))
+    assert wait_for(lambda: any(p.name.startswith(".paths_raw") for p in ws2d.file("data").iterdir()))
     os.killpg(proc.pid, signal.SIGKILL)  # the runner, the stage and its workers at once
     proc.wait()
     assert not ws2d.file(paths.PATHS_RAW).exists()  # no half-written file under the final name
