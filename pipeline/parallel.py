@@ -159,6 +159,9 @@ def run_chunks(jobs, resources, desc: str, unit_counts=None, timeout=None, total
         from joblib import Parallel, delayed
 
         with _backend(resources):
+            if resources.backend == "ray":  # ray's joblib backend returns lists only
+                yield from _run_batches(jobs, workers, timeout, bar)
+                return
             par = Parallel(n_jobs=workers, return_as="generator", pre_dispatch="2*n_jobs")
             pending = []
 
@@ -172,6 +175,20 @@ def run_chunks(jobs, resources, desc: str, unit_counts=None, timeout=None, total
                 yield result
     finally:
         bar.close()
+
+
+def _run_batches(jobs, workers: int, timeout, bar):
+    """For joblib backends without generator support: a few jobs per batch, in order."""
+    import itertools
+
+    from joblib import Parallel, delayed
+
+    it = iter(jobs)
+    while batch := list(itertools.islice(it, 2 * workers)):
+        results = Parallel(n_jobs=workers)(delayed(run_with_retry)(j, timeout, 1, True) for j in batch)
+        for job, result in zip(batch, results):
+            bar.update(job.get("units", 1))
+            yield result
 
 
 def _run_threads(jobs, workers: int, timeout, bar):
