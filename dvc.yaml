@@ -160,6 +160,7 @@ stages:
       - pipeline/params.py
       - pipeline/paths.py
       - pipeline/plots.py
+      - pipeline/progress.py
       - pipeline/recall.py
       - pipeline/seeds.py
       - pipeline/stage_main.py

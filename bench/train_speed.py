@@ -29,7 +29,7 @@ from pipeline.dataset import midpoint_table  # noqa: E402
 from pipeline.env import load_env  # noqa: E402
 from pipeline.nets import TrainConfig, forward_numpy, train_batched  # noqa: E402
 from pipeline.params import load_params  # noqa: E402
-from pipeline.training import MidpointData, normalise, split_pairs  # noqa: E402
+from pipeline.training import MidpointData, normalise, normalise_inputs, split_pairs  # noqa: E402
 
 
 def plain_torch(x_tr, y_tr, epochs, batch, lr, seed):
@@ -72,8 +72,7 @@ def main() -> None:
     data = MidpointData(table, env.dimension)
     tp = params.train
     tr_ids, va_ids, te_ids = split_pairs(data.pair_ids, tp.n_test, tp.val_fraction, params.seed)
-    dim = env.dimension
-    xn = np.concatenate([normalise(data.x[..., :dim], env), normalise(data.x[..., dim:], env)], axis=2)
+    xn = normalise_inputs(data.x, env)
     yn = normalise(data.y, env)
     tr, va, te = data.rows(tr_ids), data.rows(va_ids), data.rows(te_ids)
     half = (np.asarray(env.bounds.high) - np.asarray(env.bounds.low)) / 2

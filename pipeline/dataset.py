@@ -6,7 +6,6 @@ Each function reads its inputs and writes its outputs through
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,10 +20,7 @@ from .geometry import path_length, point_at_fraction
 from .parallel import n_workers, run_chunks
 from .seeds import derive_seed
 from .params import Params
-
-
-def say(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
+from .progress import say
 
 
 def _env(params: Params, root: Path) -> Environment:

@@ -3,7 +3,6 @@ obstacles, repair what collides, and compare with OMPL RRT on the same pairs."""
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -19,16 +18,13 @@ from .nets import forward_numpy
 from .parallel import run_chunks
 from .seeds import derive_seed
 from .params import Params
+from .progress import say
 from .recall import load_model
-from .training import MidpointData, normalise
+from .training import MidpointData, normalise_inputs
 
 METRIC_KEYS = ("n_test", "collision_free_rate", "collision_free_rate_repaired",
                "path_length_ratio_median", "recall_us_per_path", "rrt_ms_per_path",
                "speedup_vs_rrt", "train_seconds")
-
-
-def say(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def collides(paths_arr: np.ndarray, env) -> np.ndarray:
@@ -197,9 +193,7 @@ def _write_plots(root, env, model, data, rows, recalled, hit, rrt, test_ids, ep)
                      hit[:n], f"{env.name}: {n} test pairs, recalled ({len(recalled[0])} points, "
                               f"depth {model.depth}) vs RRT; {int((~hit).sum())}/{len(hit)} "
                               f"collision-free")
-    dim = env.dimension
-    x = data.x[:, rows]
-    xn = np.concatenate([normalise(x[..., :dim], env), normalise(x[..., dim:], env)], axis=2)
+    xn = normalise_inputs(data.x[:, rows], env)
     pred = forward_numpy(model.layers, xn.astype(np.float32)) * model.half + model.center
     plots.midpoints_plot(plot_dir / "midpoints.png", env, data.y[:, rows], pred)
     curves_tbl, _ = art.read_table(root / paths.LEARNING_CURVES, "learning_curves")

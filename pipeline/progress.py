@@ -6,6 +6,11 @@ import sys
 import time
 
 
+def say(msg: str) -> None:
+    """One line of a stage's report, on stderr (stdout stays for data)."""
+    print(msg, file=sys.stderr, flush=True)
+
+
 class _Lines:
     """Fallback for logs (CI, redirected stderr): one line per 10% or per 30 s."""
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,11 +16,8 @@ from .hashing import md5_file
 from .nets import TrainConfig, train_batched
 from .seeds import derive_seed
 from .params import Params
+from .progress import say
 from .recall import CARD_VERSION
-
-
-def say(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def split_pairs(pair_ids: np.ndarray, n_test: int, val_fraction: float, seed: int):
@@ -69,6 +65,12 @@ def normalise(points: np.ndarray, env: Environment) -> np.ndarray:
     return (points - (low + high) / 2) / ((high - low) / 2)
 
 
+def normalise_inputs(x: np.ndarray, env: Environment) -> np.ndarray:
+    """Normalise network inputs (..., 2 dim): both endpoints by the bounds."""
+    dim = env.dimension
+    return np.concatenate([normalise(x[..., :dim], env), normalise(x[..., dim:], env)], axis=-1)
+
+
 def run_train(params: Params, root: Path = Path(".")) -> dict:
     env = load_env(root / params.env)
     table, meta = art.read_table(root / paths.MIDPOINTS, "midpoints", env)
@@ -84,8 +86,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     if tp.batch_size > len(train_ids):
         raise ParamsError(f"params.yaml: key 'train.batch_size': {tp.batch_size} is larger than the "
                           f"{len(train_ids)} training pairs; lower it")
-    dim = env.dimension
-    xn = np.concatenate([normalise(data.x[..., :dim], env), normalise(data.x[..., dim:], env)], axis=2)
+    xn = normalise_inputs(data.x, env)
     yn = normalise(data.y, env)
     tr, va = data.rows(train_ids), data.rows(val_ids)
     cfg = TrainConfig(hidden_layers=tp.hidden_layers, hidden_units=tp.hidden_units,
