@@ -8,6 +8,11 @@ what is wrong and how to fix it.  The CLI maps each class to an exit code
 from __future__ import annotations
 
 
+def describe_exit(code: int | None) -> str:
+    """'killed by signal 9' or 'exit code 3', for a process's return code."""
+    return f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+
+
 class PipelineError(Exception):
     """Base class: a problem the user can fix; the message says how."""
 

@@ -24,7 +24,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from .errors import PipelineError, WorkerCrashed
+from .errors import PipelineError, WorkerCrashed, describe_exit
 from .progress import progress
 
 
@@ -69,8 +69,7 @@ def run_forked(job: dict, timeout: float | None = None):
         if not recv.poll(timeout):
             proc.kill()
             proc.join()
-            raise WorkerCrashed(f"worker for chunk {job.get('chunk')} ran past {timeout:.0f} s "
-                                f"(pairs {_pair_span(job)})")
+            raise _lost(job, f"ran past {timeout:.0f} s")
         kind, payload = recv.recv()
     except EOFError:
         kind, payload = "died", None
@@ -80,12 +79,8 @@ def run_forked(job: dict, timeout: float | None = None):
     if kind == "ok":
         return payload
     if kind == "error":
-        raise WorkerCrashed(f"worker for chunk {job.get('chunk')} failed ({payload}); pairs "
-                            f"{_pair_span(job)} were lost")
-    code = proc.exitcode
-    how = f"killed by signal {-code}" if code and code < 0 else f"exit code {code}"
-    raise WorkerCrashed(f"worker for chunk {job.get('chunk')} died ({how}); pairs "
-                        f"{_pair_span(job)} were lost")
+        raise _lost(job, f"failed ({payload})")
+    raise _lost(job, f"died ({describe_exit(proc.exitcode)})")
 
 
 def run_with_retry(job: dict, timeout: float | None = None, retries: int = 1, spawn: bool = False):
@@ -112,24 +107,23 @@ def run_in_subprocess(job: dict, timeout: float | None = None):
         proc = subprocess.run([sys.executable, "-m", "pipeline.worker"], input=pickle.dumps(job),
                               capture_output=True, timeout=timeout, env=env)
     except subprocess.TimeoutExpired:
-        raise WorkerCrashed(f"worker for chunk {job.get('chunk')} ran past {timeout:.0f} s "
-                            f"(pairs {_pair_span(job)})") from None
+        raise _lost(job, f"ran past {timeout:.0f} s") from None
     if proc.returncode != 0:
         tail = proc.stderr.decode(errors="replace").strip().splitlines()[-3:]
-        how = (f"killed by signal {-proc.returncode}" if proc.returncode < 0
-               else f"exit code {proc.returncode}")
-        raise WorkerCrashed(f"worker for chunk {job.get('chunk')} died ({how}); pairs "
-                            f"{_pair_span(job)} were lost. {' | '.join(tail)}")
+        raise _lost(job, f"died ({describe_exit(proc.returncode)})", " | ".join(tail))
     return pickle.loads(proc.stdout)
 
 
-def _pair_span(job) -> str:
+def _lost(job, what: str, detail: str = "") -> WorkerCrashed:
+    """The error for a chunk that did not come back, naming the pairs it held."""
     ids = [item[0] for item in job.get("items", [])]
-    return f"{min(ids)}..{max(ids)}" if ids else "none"
+    span = f"{min(ids)}..{max(ids)}" if ids else "none"
+    msg = f"worker for chunk {job.get('chunk')} {what}; pairs {span} were lost"
+    return WorkerCrashed(f"{msg}. {detail}" if detail else msg)
 
 
 def n_workers(n_jobs: int) -> int:
-    return os.cpu_count() or 1 if n_jobs == -1 else max(1, n_jobs)
+    return (os.cpu_count() or 1) if n_jobs == -1 else max(1, n_jobs)
 
 
 def run_chunks(jobs, resources, desc: str, unit_counts=None, timeout=None, total=None):

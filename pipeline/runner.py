@@ -24,7 +24,7 @@ from pathlib import Path
 
 from .cache import Cache
 from .dag import Dag, plan_order, topo_order
-from .errors import ArtifactError, RunLocked, StageFailed
+from .errors import ArtifactError, RunLocked, StageFailed, describe_exit
 from .hashing import STATE_DIR, Hasher
 from .imports import drop_imports, superseded, valid_imports
 from .lockfile import current_entry, info_of, lock_text, read_lock, stage_status, write_lock
@@ -97,8 +97,7 @@ def run_stage_cmd(dag: Dag, name: str, verbose: bool = False) -> float:
     if rc == 128 + signal.SIGINT:
         raise KeyboardInterrupt
     if rc != 0:
-        how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
-        exc = StageFailed(f"stage '{name}' failed ({how}); its outputs were not recorded in "
+        exc = StageFailed(f"stage '{name}' failed ({describe_exit(rc)}); its outputs were not recorded in "
                           f"dvc.lock. Fix the problem above and rerun `pipeline run {name}`.")
         if rc in _PASSED_THROUGH:
             exc.exit_code = rc  # a bad environment, params or artefact keeps its own exit code
