@@ -42,7 +42,7 @@ class Box:
         hi = np.asarray(self.high)
         t0 = np.zeros(len(p))
         t1 = np.ones(len(p))
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # +-inf: unbounded slab
             ta = (lo - p) / d
             tb = (hi - p) / d
         parallel = d == 0

@@ -18,7 +18,7 @@ coord = st.floats(-2, 2, allow_nan=False, allow_infinity=False)
 def boxes(draw, dim):
     a = np.array(draw(st.lists(coord, min_size=dim, max_size=dim)))
     size = np.array(draw(st.lists(st.floats(0.01, 1.5), min_size=dim, max_size=dim)))
-    return Box(tuple(a), tuple(a + size))
+    return Box(tuple(a.tolist()), tuple((a + size).tolist()))  # plain floats, as env files give
 
 
 @st.composite
