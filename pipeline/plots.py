@@ -76,7 +76,9 @@ def _draw_env_2d(ax, env, plt):
 
 
 def _box_faces(lo, hi):
-    c = np.array(list(itertools.product(*zip(lo, hi))))  # 8 corners, index bits = (x, y, z)
+    """The 6 faces of the box's projection on x, y, z: 8 corners whatever the dimension (a
+    box of dimension d has 2^d corners; at d = 50 enumerating them exhausted memory)."""
+    c = np.array(list(itertools.product(*zip(lo[:3], hi[:3]))))  # index bits = (x, y, z)
     quads = [(0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5)]
     return [c[list(q)] for q in quads]
 
@@ -90,7 +92,7 @@ def _draw_env_3d(ax, env):
                                                  edgecolor="0.3", alpha=0.35, lw=0.4))
         elif isinstance(o, Sphere):
             u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
-            c, r = o.center, o.radius
+            c, r = o.center[:3], o.radius  # above 3D: its x-y-z projection
             ax.plot_wireframe(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v),
                               c[2] + r * np.cos(v), color="0.4", lw=0.4)
     for reg, color in ((env.start_region, "tab:green"), (env.goal_region, "tab:red")):
