@@ -1,6 +1,7 @@
 # The pipeline, in DVC's own schema: `pipeline run all` and `dvc repro` both run it.
 # ${...} is interpolated from params.yaml, so the env dependency follows `env:`.
-# Each stage lists the code it runs (its module and the library modules it imports).
+# Each stage lists exactly the code it runs: its module in stages/ and the project files that
+# module imports (`python -m pipeline.codedeps` prints them; tests/test_codedeps.py checks).
 stages:
   sample:
     desc: "Draw start/goal pairs from the two regions"
@@ -9,21 +10,16 @@ stages:
       - ${env}
       - stages/sample.py
       - pipeline/artifacts.py
-      - pipeline/dataset.py
       - pipeline/env.py
       - pipeline/errors.py
-      - pipeline/feasibility.py
       - pipeline/geometry.py
-      - pipeline/hashing.py
-      - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
-      - pipeline/planning.py
       - pipeline/progress.py
+      - pipeline/sampling.py
       - pipeline/seeds.py
       - pipeline/stage_main.py
-      - pipeline/worker.py
-      - pipeline/worker_preload.py
+      - stages/__init__.py
     params:
       - seed
       - sample
@@ -37,7 +33,6 @@ stages:
       - data/endpoints.parquet
       - stages/plan.py
       - pipeline/artifacts.py
-      - pipeline/dataset.py
       - pipeline/env.py
       - pipeline/errors.py
       - pipeline/feasibility.py
@@ -52,6 +47,7 @@ stages:
       - pipeline/stage_main.py
       - pipeline/worker.py
       - pipeline/worker_preload.py
+      - stages/__init__.py
     params:
       - seed
       - plan
@@ -67,21 +63,14 @@ stages:
       - data/paths_raw.parquet
       - stages/filter.py
       - pipeline/artifacts.py
-      - pipeline/dataset.py
       - pipeline/env.py
       - pipeline/errors.py
-      - pipeline/feasibility.py
       - pipeline/geometry.py
-      - pipeline/hashing.py
-      - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
-      - pipeline/planning.py
       - pipeline/progress.py
-      - pipeline/seeds.py
       - pipeline/stage_main.py
-      - pipeline/worker.py
-      - pipeline/worker_preload.py
+      - stages/__init__.py
     params:
       - filter
     outs:
@@ -96,21 +85,20 @@ stages:
       - data/paths_filtered.parquet
       - stages/smooth.py
       - pipeline/artifacts.py
-      - pipeline/dataset.py
       - pipeline/env.py
       - pipeline/errors.py
-      - pipeline/feasibility.py
       - pipeline/geometry.py
-      - pipeline/hashing.py
       - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
       - pipeline/planning.py
       - pipeline/progress.py
       - pipeline/seeds.py
+      - pipeline/smoothing.py
       - pipeline/stage_main.py
       - pipeline/worker.py
       - pipeline/worker_preload.py
+      - stages/__init__.py
     params:
       - seed
       - plan
@@ -128,18 +116,12 @@ stages:
       - pipeline/dataset.py
       - pipeline/env.py
       - pipeline/errors.py
-      - pipeline/feasibility.py
       - pipeline/geometry.py
-      - pipeline/hashing.py
-      - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
-      - pipeline/planning.py
       - pipeline/progress.py
-      - pipeline/seeds.py
       - pipeline/stage_main.py
-      - pipeline/worker.py
-      - pipeline/worker_preload.py
+      - stages/__init__.py
     params:
       - midpoints
     outs:
@@ -165,6 +147,7 @@ stages:
       - pipeline/seeds.py
       - pipeline/stage_main.py
       - pipeline/training.py
+      - stages/__init__.py
     params:
       - seed
       - train
@@ -186,7 +169,6 @@ stages:
       - pipeline/errors.py
       - pipeline/evaluation.py
       - pipeline/geometry.py
-      - pipeline/hashing.py
       - pipeline/mcap_export.py
       - pipeline/nets.py
       - pipeline/parallel.py
@@ -196,11 +178,14 @@ stages:
       - pipeline/plots.py
       - pipeline/progress.py
       - pipeline/recall.py
+      - pipeline/repair.py
       - pipeline/seeds.py
+      - pipeline/smoothing.py
       - pipeline/stage_main.py
       - pipeline/training.py
       - pipeline/worker.py
       - pipeline/worker_preload.py
+      - stages/__init__.py
     params:
       - seed
       - smooth

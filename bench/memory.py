@@ -25,9 +25,9 @@ PROBE = """
 import resource, sys, time
 from pathlib import Path
 from pipeline.params import load_params
-from pipeline import dataset
+import importlib
 t0 = time.perf_counter()
-getattr(dataset, "run_" + sys.argv[1])(load_params(), Path("."))
+getattr(importlib.import_module("stages." + sys.argv[1]), "run_" + sys.argv[1])(load_params(), Path("."))
 print("RESULT", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter() - t0)
 """
 

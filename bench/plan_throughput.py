@@ -19,12 +19,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from pipeline.dataset import _planner_kwargs, sample_endpoints  # noqa: E402
 from pipeline.env import load_env  # noqa: E402
 from pipeline.parallel import run_chunks  # noqa: E402
 from pipeline.seeds import derive_seed  # noqa: E402
 from pipeline.params import PlanParams, Resources  # noqa: E402
-from pipeline.planning import Planner  # noqa: E402
+from pipeline.planning import Planner, plan_chunk, planner_kwargs  # noqa: E402
+from pipeline.sampling import sample_endpoints  # noqa: E402
 
 
 def plan_rate(env, starts, goals, p: PlanParams, workers: int, resources=None) -> tuple[float, int]:
@@ -32,8 +32,8 @@ def plan_rate(env, starts, goals, p: PlanParams, workers: int, resources=None) -
     for c, lo in enumerate(range(0, len(starts), p.chunk_size)):
         items = [(lo + i, s.tolist(), g.tolist())
                  for i, (s, g) in enumerate(zip(starts[lo:lo + p.chunk_size], goals[lo:lo + p.chunk_size]))]
-        jobs.append({"op": "plan", "env": env.canonical_json(), "seed": derive_seed(1, "plan", c),
-                     "planner": _planner_kwargs(p), "restarts": p.restarts, "items": items, "chunk": c})
+        jobs.append({"op": plan_chunk, "env": env.canonical_json(), "seed": derive_seed(1, "plan", c),
+                     "planner": planner_kwargs(p), "restarts": p.restarts, "items": items, "chunk": c})
     t0 = time.perf_counter()
     checks = 0
     for rows in run_chunks(jobs, resources or Resources(n_jobs=workers), f"{workers} worker(s)"):

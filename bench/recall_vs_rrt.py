@@ -60,6 +60,7 @@ def main() -> None:
 
     ou.RNG.setSeed(7)
     from pipeline.planning import Planner
+    from pipeline.smoothing import smooth_path
 
     p = load_params().plan
     planner = Planner(env, planner=p.planner, max_checks=p.max_checks, time_limit=p.time_limit)
@@ -69,7 +70,7 @@ def main() -> None:
         t0 = time.perf_counter()
         status, states, _c, _t = planner.solve(s, g)
         if status == "exact":
-            planner.smooth(states, steps)
+            smooth_path(planner, states, steps)
             solved += 1
         times.append(time.perf_counter() - t0)
     rrt_us = float(np.mean(times) * 1e6)

@@ -1,4 +1,4 @@
-"""OMPL planning and smoothing.  Runs inside worker processes only.
+"""OMPL planning: the RRT planners and the validity checks.  Runs inside worker processes only.
 
 Facts this module relies on (see FINDINGS.md): OMPL objects are built inside
 functions, never in module globals; ``ss.setup()`` is only called after the
@@ -149,38 +149,34 @@ class Planner:
             status = STATUS_APPROX
         return status, [], checks, seconds
 
-    # -- smoothing --------------------------------------------------------
-    def smooth(self, states, steps):
-        """Apply PathSimplifier steps, checked against the inflated obstacles."""
-        og = self.og
-        ss, si, _mv = self._make_setup()
-        si.setup()  # the simplifier needs a set-up SpaceInformation, or OMPL segfaults
-        path = og.PathGeometric(si)
-        for xs in states:
-            path.append(self._state(si, xs))  # append() copies the state
-        ps = og.PathSimplifier(si)
-        for step in steps:
-            if step == "reduce_vertices":
-                ps.reduceVertices(path)
-            elif step == "partial_shortcut":
-                ps.partialShortcutPath(path)
-            elif step == "rope_shortcut":
-                ps.ropeShortcutPath(path)
-            elif step == "collapse_close_vertices":
-                ps.collapseCloseVertices(path)
-            elif step == "bspline":
-                ps.smoothBSpline(path)
-            elif step == "simplify_max":
-                ps.simplifyMax(path)
-            else:  # params validation makes this unreachable
-                raise ValueError(f"unknown smoothing step {step!r}")
-        out = [tuple(path.getState(i)[j] for j in range(self.dim)) for i in range(path.getStateCount())]
-        if self.path_valid(out):
-            return out
-        return [tuple(x) for x in states]
-
     def path_valid(self, states) -> bool:
         pts = [list(s) for s in states]
         if not all(self.state_valid(p) for p in pts):
             return False
         return all(self.segment_free(a, b) for a, b in zip(pts, pts[1:]))
+
+
+def planner_kwargs(p) -> dict:
+    """The Planner arguments of a ``plan`` params section (plain values: they cross to workers)."""
+    return {"planner": p.planner, "max_checks": p.max_checks, "time_limit": p.time_limit,
+            "rrt_range": p.range, "goal_bias": p.goal_bias}
+
+
+def planner_from_job(job: dict, inflation: float | None = None) -> Planner:
+    """The Planner of a worker job: its environment (canonical JSON) and planner arguments."""
+    from .env import env_from_json
+
+    return Planner(env_from_json(job["env"]), inflation=inflation, **job["planner"])
+
+
+def plan_chunk(job: dict) -> list:
+    """Worker op of the plan stage: ``restarts`` solves per pair of ``job["items"]``."""
+    planner = planner_from_job(job)
+    out = []
+    for pair_id, start, goal in job["items"]:
+        for restart in range(job["restarts"]):
+            status, states, checks, seconds = planner.solve(start, goal)
+            out.append((pair_id, restart, status, states, checks, seconds))
+            if job.get("stop_on_success") and status == "exact":
+                return out
+    return out

@@ -1,4 +1,4 @@
-"""The train stage: split pairs, train the 2^d - 1 networks, save model, card and curves."""
+"""Training library of the train stage (:mod:`stages.train`): split pairs, train the 2^d - 1 networks, save model, card and curves."""
 
 from __future__ import annotations
 
@@ -10,13 +10,9 @@ import pyarrow as pa
 
 from . import artifacts as art
 from . import paths
-from .env import Environment, load_env
-from .errors import ParamsError
-from .hashing import md5_file
-from .nets import TrainConfig, train_batched
+from .env import Environment
 from .seeds import derive_seed
 from .params import Params
-from .progress import say
 from .recall import CARD_VERSION
 
 
@@ -69,45 +65,6 @@ def normalise_inputs(x: np.ndarray, env: Environment) -> np.ndarray:
     """Normalise network inputs (..., 2 dim): both endpoints by the bounds."""
     dim = env.dimension
     return np.concatenate([normalise(x[..., :dim], env), normalise(x[..., dim:], env)], axis=-1)
-
-
-def run_train(params: Params, root: Path = Path(".")) -> dict:
-    env = load_env(root / params.env)
-    table, meta = art.read_table(root / paths.MIDPOINTS, "midpoints", env)
-    depth = int(meta["params"]["depth"])
-    tp = params.train
-    data = MidpointData(table, env.dimension)
-    n_pairs = len(data.pair_ids)
-    if tp.n_test >= n_pairs:
-        raise ParamsError(f"params.yaml: key 'train.n_test': {tp.n_test} test pairs leave none to "
-                          f"train on ({n_pairs} pairs in {paths.MIDPOINTS}); lower it or raise "
-                          f"sample.n_pairs")
-    train_ids, val_ids, test_ids = split_pairs(data.pair_ids, tp.n_test, tp.val_fraction, params.seed)
-    if tp.batch_size > len(train_ids):
-        raise ParamsError(f"params.yaml: key 'train.batch_size': {tp.batch_size} is larger than the "
-                          f"{len(train_ids)} training pairs; lower it")
-    xn = normalise_inputs(data.x, env)
-    yn = normalise(data.y, env)
-    tr, va = data.rows(train_ids), data.rows(val_ids)
-    cfg = TrainConfig(hidden_layers=tp.hidden_layers, hidden_units=tp.hidden_units,
-                      batch_size=tp.batch_size, lr=tp.lr, max_epochs=tp.max_epochs,
-                      patience=tp.patience, lr_decay=tp.lr_decay,
-                      seed=derive_seed(params.seed, "train"))
-    model, curves, info = train_batched(xn[:, tr], yn[:, tr], xn[:, va], yn[:, va], cfg)
-    save_model(root / paths.MODEL_DIR, model, curves, info, env, depth, params,
-               dataset_md5=md5_file(root / paths.MIDPOINTS),
-               split={"n_train": len(train_ids), "n_val": len(val_ids), "n_test": len(test_ids),
-                      "test_pair_ids": test_ids.tolist()})
-    art.write_json(root / paths.TRAIN_TIMING, {
-        "train_seconds": info["train_seconds"], "epochs_run": info["epochs_run"],
-        "steps": info["steps"], "networks": data.k, "train_pairs": len(train_ids),
-        "note": "wall-clock time varies run to run; it is kept out of the model card"})
-    final_val = ([curves["val"][e - 1][j] for j, e in enumerate(info["best_epochs"])]
-                 if curves["val"] else None)
-    say(f"train: {data.k} networks on {len(train_ids)} pairs ({len(val_ids)} validation, "
-        f"{len(test_ids)} held out), {info['epochs_run']} epochs in {info['train_seconds']:.2f} s; "
-        f"best validation epochs {info['best_epochs']}")
-    return {**info, "final_val": final_val}
 
 
 def save_model(model_dir: Path, model, curves, info, env, depth, params: Params, dataset_md5: str,

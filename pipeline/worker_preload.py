@@ -6,7 +6,7 @@ Importing OMPL creates no RNG: the seed is still set first thing in each child
 
 from ompl import base, geometric, util  # noqa: F401
 
-from . import env, geometry, planning, worker  # noqa: F401
+from . import env, geometry, planning, worker  # noqa: F401  (the ops' own modules load on unpickling)
 
 # Ctrl-C reaches the whole process group.  Workers ignore it from birth (the fork
 # server passes its handlers to the children it forks): the stage process alone

@@ -7,7 +7,8 @@ import hashlib
 
 import pytest
 
-from pipeline import dataset, paths
+from pipeline import paths
+from stages import filter as filter_stage, plan, sample, smooth
 
 distributed = pytest.importorskip("distributed", reason="the test extra installs dask[distributed]")
 
@@ -26,17 +27,17 @@ def md5(p):
 
 def test_dask_backend_matches_local_byte_for_byte(ws2d, cluster):
     params = ws2d.params()
-    dataset.run_sample(params, ws2d.path)
-    dataset.run_plan(params, ws2d.path)
-    dataset.run_filter(params, ws2d.path)
-    dataset.run_smooth(params, ws2d.path)
+    sample.run_sample(params, ws2d.path)
+    plan.run_plan(params, ws2d.path)
+    filter_stage.run_filter(params, ws2d.path)
+    smooth.run_smooth(params, ws2d.path)
     local = {p: md5(ws2d.file(p)) for p in (paths.PATHS_RAW, paths.PATHS_SMOOTH)}
     ws2d.write_params("data/envs/tiny2d.yaml", resources={"backend": "dask", "address": cluster})
     params = ws2d.params()
     assert params.resources.backend == "dask"
-    dataset.run_plan(params, ws2d.path)
-    dataset.run_filter(params, ws2d.path)
-    dataset.run_smooth(params, ws2d.path)
+    plan.run_plan(params, ws2d.path)
+    filter_stage.run_filter(params, ws2d.path)
+    smooth.run_smooth(params, ws2d.path)
     assert {p: md5(ws2d.file(p)) for p in local} == local
     with distributed.Client(cluster) as client:
         prefixes = client.run_on_scheduler(
@@ -47,8 +48,8 @@ def test_dask_backend_matches_local_byte_for_byte(ws2d, cluster):
 def test_dask_backend_without_address_says_what_to_set(ws2d):
     ws2d.write_params("data/envs/tiny2d.yaml", resources={"backend": "dask", "address": ""})
     params = ws2d.params()
-    dataset.run_sample(params, ws2d.path)
+    sample.run_sample(params, ws2d.path)
     from pipeline.errors import PipelineError
 
     with pytest.raises(PipelineError, match="set resources.address"):
-        dataset.run_plan(params, ws2d.path)
+        plan.run_plan(params, ws2d.path)

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import ast
 import copy
-from pathlib import Path
 
 import pytest
-import yaml
 
 from conftest import ROOT
 from pipeline.dag import load_dag, parse_dag, plan_order, topo_order
@@ -98,40 +95,3 @@ def test_shipped_dvc_yaml_loads():
     d = load_dag(ROOT)
     assert topo_order(d) == ["sample", "plan", "filter", "smooth", "midpoints", "train", "evaluate"]
     assert all("data/envs/" in st.deps[0] for st in d.stages.values())
-
-
-def _imports(module: Path) -> set[str]:
-    tree = ast.parse(module.read_text())
-    found = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom):
-            if node.level == 1 and node.module:
-                found.add(f"pipeline/{node.module.split('.')[0]}.py")
-            elif node.level == 1:
-                found |= {f"pipeline/{a.name}.py" for a in node.names}
-            elif node.module and node.module.startswith("pipeline."):
-                found.add(node.module.replace(".", "/") + ".py")
-        elif isinstance(node, ast.Import):
-            found |= {a.name.replace(".", "/") + ".py" for a in node.names if a.name.startswith("pipeline.")}
-    return {f for f in found if (ROOT / f).is_file()}
-
-
-def _closure(start: str) -> set[str]:
-    seen, todo = set(), [start]
-    while todo:
-        f = todo.pop()
-        if f in seen:
-            continue
-        seen.add(f)
-        todo.extend(_imports(ROOT / f))
-    return seen
-
-
-def test_every_stage_lists_the_code_it_runs():
-    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
-    for name, body in stages.items():
-        code = _closure(f"stages/{name}.py")
-        if name in ("plan", "smooth", "evaluate"):  # they start worker processes
-            code |= _closure("pipeline/worker.py")
-        missing = code - set(body["deps"])
-        assert not missing, f"stage {name} does not list {sorted(missing)} in its deps"

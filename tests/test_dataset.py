@@ -14,12 +14,14 @@ import pytest
 
 from conftest import TINY_2D, TINY_3D
 from pipeline import artifacts as art, dataset, paths
+from pipeline.sampling import sample_endpoints
+from stages import filter as filter_stage, midpoints, plan, sample, smooth
 from pipeline.env import parse_env
 from pipeline.errors import UnsolvableError
 from pipeline.geometry import path_collisions
 
-STAGES = [dataset.run_sample, dataset.run_plan, dataset.run_filter, dataset.run_smooth,
-          dataset.run_midpoints]
+STAGES = [sample.run_sample, plan.run_plan, filter_stage.run_filter, smooth.run_smooth,
+          midpoints.run_midpoints]
 
 
 def run_dataset(ws):
@@ -126,10 +128,10 @@ def test_sampling_redraws_endpoints_inside_obstacles():
     doc = copy.deepcopy(TINY_2D)
     doc["obstacles"].append({"box": {"low": [-1.0, 0.5], "high": [-0.7, 1.0]}})  # covers 60% of C_s
     env = parse_env(doc)
-    starts, goals, stats = dataset.sample_endpoints(env, 200, seed=3, max_redraws=50)
+    starts, goals, stats = sample_endpoints(env, 200, seed=3, max_redraws=50)
     assert len(starts) == 200 and stats["redrawn_endpoints"] > 50 and stats["dropped_pairs"] == 0
     assert env.free(starts).all() and env.free(goals).all()
-    starts, _, stats = dataset.sample_endpoints(env, 200, seed=3, max_redraws=0)
+    starts, _, stats = sample_endpoints(env, 200, seed=3, max_redraws=0)
     assert stats["dropped_pairs"] > 50 and len(starts) == 200 - stats["dropped_pairs"]
 
 
@@ -139,10 +141,10 @@ def test_closed_corridor_fails_fast_with_a_diagnosis(workspace):
     doc["obstacles"] = [{"box": {"low": [-0.05, -1.0], "high": [0.05, 1.0]}}]  # a full-height wall
     workspace.write_params(workspace.write_env(doc), plan={"max_checks": 200000, "time_limit": 60})
     params = workspace.params()
-    dataset.run_sample(params, workspace.path)
+    sample.run_sample(params, workspace.path)
     t0 = time.monotonic()
     with pytest.raises(UnsolvableError, match="walled.*close every corridor"):
-        dataset.run_plan(params, workspace.path)
+        plan.run_plan(params, workspace.path)
     assert time.monotonic() - t0 < 30
     assert not workspace.file(paths.PATHS_RAW).exists()
 
@@ -156,10 +158,10 @@ def test_unfindable_passage_stops_after_the_probe(workspace):
                         {"box": {"low": [-0.05, 0.3001], "high": [0.05, 1.0]}}]
     workspace.write_params(workspace.write_env(doc), plan={"max_checks": 3000, "probe_pairs": 20})
     params = workspace.params()
-    dataset.run_sample(params, workspace.path)
+    sample.run_sample(params, workspace.path)
     t0 = time.monotonic()
     with pytest.raises(UnsolvableError, match="none of the first 20 pairs"):
-        dataset.run_plan(params, workspace.path)
+        plan.run_plan(params, workspace.path)
     assert time.monotonic() - t0 < 30
 
 

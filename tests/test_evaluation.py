@@ -18,6 +18,7 @@ from pipeline.env import parse_env
 from pipeline.evaluation import METRIC_KEYS, collides, path_ok
 from pipeline.parallel import run_in_subprocess
 from pipeline.mcap_export import write_evaluation_mcap
+from pipeline.repair import repair_chunk
 
 
 def test_planted_colliding_path_is_detected_and_repaired():
@@ -27,7 +28,7 @@ def test_planted_colliding_path_is_detected_and_repaired():
     clean = np.array([[-0.8, 0.8], [-0.2, 0.4], [0.3, 0.35], [0.6, 0.0], [0.8, -0.8]])
     assert collides(np.stack([planted[[0, 2]], planted[[0, 2]]]), env).all()
     assert collides(planted[None], env)[0] and not collides(clean[None], env)[0]
-    job = {"op": "repair", "env": env.canonical_json(), "seed": 5,
+    job = {"op": repair_chunk, "env": env.canonical_json(), "seed": 5,
            "planner": {"planner": "RRT", "max_checks": 20000, "time_limit": 10.0},
            "steps": ["reduce_vertices", "partial_shortcut"],
            "items": [(0, planted.tolist(), []), (1, clean.tolist(), [])], "chunk": "t"}
@@ -42,7 +43,7 @@ def test_repair_falls_back_to_the_rrt_path_when_a_segment_cannot_be_planned():
     env = parse_env(copy.deepcopy(TINY_2D))
     planted = np.array([[-0.8, 0.8], [-0.2, -0.2], [0.8, -0.8]])
     fallback = [[-0.8, 0.8], [-0.2, 0.4], [0.3, 0.35], [0.6, 0.0], [0.8, -0.8]]
-    job = {"op": "repair", "env": env.canonical_json(), "seed": 5,
+    job = {"op": repair_chunk, "env": env.canonical_json(), "seed": 5,
            "planner": {"planner": "RRT", "max_checks": 10, "time_limit": 10.0},  # hopeless budget
            "steps": [], "items": [(0, planted.tolist(), fallback)], "chunk": "t"}
     [(_, path, how)] = run_in_subprocess(job)
