@@ -31,6 +31,8 @@ class TrainConfig:
     patience: int = 0
     lr_decay: bool = True
     seed: int = 1
+    experts: int = 1          # K hierarchies trained winner-takes-all (1: plain regression)
+    relax: float = 0.05       # share of each pair's weight spread over the losing experts
 
 
 class BatchedMLP:
@@ -125,7 +127,7 @@ class Adam:
         self.flat.addcdiv_(self.m, denom, value=-lr / (1 - self.b1 ** self.t))
 
 
-def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig):
+def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=None):
     """Train K networks on (K, N, in) -> (K, N, out) arrays (already normalised).
 
     Returns (model, curves, info): curves holds per-epoch train and validation
@@ -137,21 +139,46 @@ def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig):
     torch.set_num_threads(1)  # tiny matrices: one thread is faster, and results never depend on it
     try:
         with torch.no_grad():
-            return _train(x_train, y_train, x_val, y_val, cfg)
+            return _train(x_train, y_train, x_val, y_val, cfg, assign_init)
     finally:
         torch.set_num_threads(prev_threads)
 
 
-def _train(x_train, y_train, x_val, y_val, cfg):
-    k, n, n_in = x_train.shape
+def _pair_errors(model, x, y, k_exp):
+    """Teacher-forced squared error per (expert, pair): (K, N), summed over the expert's networks."""
+    err = ((model.forward(x) - y) ** 2).mean(dim=2)  # (K*M, N)
+    return err.view(k_exp, -1, err.shape[1]).sum(dim=1)
+
+
+def _weights(assign, k_exp, m, relax):
+    """(K*M, N) loss weights: the assigned expert 1 - relax, the others share relax."""
+    n = assign.shape[0]
+    if k_exp == 1:
+        return torch.ones(m, n)
+    w = torch.full((k_exp, n), relax / (k_exp - 1))
+    w[assign, torch.arange(n)] = 1.0 - relax
+    return w.repeat_interleave(m, dim=0)
+
+
+def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None):
+    """x, y: (M, N, .) per-node tables; with ``cfg.experts`` K > 1 every node has K copies
+    (network j * M + k), each pair is weighted towards the expert whose whole path fits it
+    best (re-decided every epoch, starting from ``assign_init``): multiple-choice learning,
+    so each expert learns one consistent route instead of the average of several."""
+    k_exp = cfg.experts
+    m, n, n_in = x_train.shape
     n_out = y_train.shape[2]
+    k = k_exp * m
     gen = torch.Generator().manual_seed(cfg.seed)
     model = BatchedMLP(k, n_in, n_out, cfg.hidden_layers, cfg.hidden_units, generator=gen)
-    xt = torch.as_tensor(x_train, dtype=torch.float32)
-    yt = torch.as_tensor(y_train, dtype=torch.float32)
+    xt = torch.as_tensor(x_train, dtype=torch.float32).repeat(k_exp, 1, 1)
+    yt = torch.as_tensor(y_train, dtype=torch.float32).repeat(k_exp, 1, 1)
     has_val = x_val is not None and x_val.shape[1] > 0
-    xv = torch.as_tensor(x_val, dtype=torch.float32) if has_val else None
-    yv = torch.as_tensor(y_val, dtype=torch.float32) if has_val else None
+    xv = torch.as_tensor(x_val, dtype=torch.float32).repeat(k_exp, 1, 1) if has_val else None
+    yv = torch.as_tensor(y_val, dtype=torch.float32).repeat(k_exp, 1, 1) if has_val else None
+    assign = (torch.as_tensor(assign_init, dtype=torch.int64) if assign_init is not None
+              else torch.zeros(n, dtype=torch.int64))
+    w = _weights(assign, k_exp, m, cfg.relax)
     opt = Adam(model.flat, model.grad, cfg.lr)
     steps_per_epoch = max(1, math.ceil(n / cfg.batch_size))
     total_steps = steps_per_epoch * cfg.max_epochs
@@ -169,18 +196,27 @@ def _train(x_train, y_train, x_val, y_val, cfg):
         train_sum = torch.zeros(k)
         for s in range(steps_per_epoch):
             idx = perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]
-            x, y = xt[:, idx], yt[:, idx]
+            x, y, wb = xt[:, idx], yt[:, idx], w[:, idx, None]
             pred, acts = model.forward(x, keep=True)
             err = pred - y
-            train_sum += (err * err).sum(dim=(1, 2)) / n_out
-            model.backward(acts, err * (2.0 / (len(idx) * n_out)))  # d(sum of per-net MSE)
+            train_sum += (wb * err * err).sum(dim=(1, 2)) / n_out
+            model.backward(acts, err * wb * (2.0 / (len(idx) * n_out)))  # d(sum of per-net MSE)
             lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total_steps)) if cfg.lr_decay else None
             opt.step(lr)
             step += 1
+        if k_exp > 1:  # winner takes all, decided on the whole path
+            assign = _pair_errors(model, xt, yt, k_exp).argmin(dim=0)
+            w = _weights(assign, k_exp, m, cfg.relax)
         curves["epoch"].append(epoch + 1)
-        curves["train"].append((train_sum / n).tolist())
+        curves["train"].append((train_sum / w.sum(dim=1)).tolist())
         if has_val:
-            val = ((model.forward(xv) - yv) ** 2).mean(dim=(1, 2))
+            sq = ((model.forward(xv) - yv) ** 2).mean(dim=2)  # (K*M, Nv)
+            if k_exp > 1:  # each network is judged on the validation pairs its expert wins
+                wv = (sq.view(k_exp, m, -1).sum(dim=1).argmin(dim=0)[None, :]
+                      == torch.arange(k_exp)[:, None]).float().repeat_interleave(m, dim=0)
+                val = (sq * wv).sum(dim=1) / wv.sum(dim=1).clamp(min=1.0)
+            else:
+                val = sq.mean(dim=1)
             curves["val"].append(val.tolist())
             better = val < best_val
             if bool(better.any()):
@@ -200,8 +236,10 @@ def _train(x_train, y_train, x_val, y_val, cfg):
         best_epochs = best_epoch.tolist()
     else:
         best_epochs = [len(curves["epoch"])] * k
+    share = torch.bincount(assign, minlength=k_exp).tolist()
     info = {"epochs_run": len(curves["epoch"]), "best_epoch": max(best_epochs),
-            "best_epochs": best_epochs, "steps": step, "train_seconds": seconds}
+            "best_epochs": best_epochs, "steps": step, "train_seconds": seconds,
+            "experts": k_exp, "expert_pairs": share}
     return model, curves, info
 
 

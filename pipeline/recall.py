@@ -23,7 +23,7 @@ import numpy as np
 from . import artifacts as art
 from .errors import ArtifactError, InputError
 
-CARD_VERSION = 1
+CARD_VERSION = 2
 
 
 def level_plan(depth: int):
@@ -40,42 +40,78 @@ def level_plan(depth: int):
 
 @dataclass
 class Model:
+    """K experts, each a hierarchy of 2^d - 1 networks (K = 1: the paper's model).
+
+    ``layers``: [(W (K*M, in, out), b (K*M, out))]; network ``j * M + k - 1`` is node
+    k (heap order) of expert j.  Every answer is *verified*: each expert recalls a
+    candidate path, and the shortest candidate that is exactly collision-free against
+    the environment's real obstacles is returned (:meth:`plan`).  Without an
+    environment (a bare model) the check covers the bounds only.
+    """
+
     depth: int
     dim: int
     low: np.ndarray
     high: np.ndarray
-    layers: list  # [(W (K, in, out), b (K, out))], K = 2^d - 1, heap order
+    layers: list
     card: dict
     env_json: str | None = None
+    experts: int = 1
+    out_scale: np.ndarray | None = None  # (K*M,) per network: its offset's scale (normalised)
 
     def __post_init__(self):
         self.center = ((self.low + self.high) / 2).astype(np.float32)
         self.half = ((self.high - self.low) / 2).astype(np.float32)
+        self.m = 2**self.depth - 1
+        n_nets = self.layers[0][0].shape[0]
+        if n_nets != self.experts * self.m:
+            raise ArtifactError(f"the weights hold {n_nets} networks, but {self.experts} experts of "
+                                f"depth {self.depth} need {self.experts * self.m}; retrain")
+        folded = self._fold_norm()
+        self._ws = tuple(np.ascontiguousarray(w) for w, _ in folded)
+        self._bs = tuple(np.ascontiguousarray(b) for _, b in folded)
         self._plan = level_plan(self.depth)
-        self._levels = [(self._fold_norm(nets), ia, ib, it) for nets, ia, ib, it in self._plan]
-        self._single = [self._fuse_level(ws, ia, ib, it) for ws, ia, ib, it in self._levels]
-        self._stacked = [(self._stack_level(ws), ia, ib, it) for ws, ia, ib, it in self._levels]
+        self._stacked = [(self._stack_level([(w[nets], b[nets][:, None, :]) for w, b in folded]),
+                          ia, ib, it) for nets, ia, ib, it in self._expert_plan()]
         self._tls = threading.local()
+        from .env import env_from_json
+        from .fastpath import Obstacles
 
-    def _fold_norm(self, nets):
-        """The level's stacked layers, in raw coordinates: normalisation folded into them.
+        self.env = env_from_json(self.env_json) if self.env_json else None
+        self.obstacles = Obstacles(self.env) if self.env is not None else _bounds_only(self)
 
-        The networks see x_n = (x - c) / h and emit y_n with y = y_n h + c; so the
-        first layer becomes W / h (rows), b - (c / h) W, and the last W h, b h + c.
+    def _fold_norm(self):
+        """All layers in raw coordinates: the normalisation folded into the first and last.
+
+        The networks see x_n = (x - c) / h and emit an offset o from the middle of
+        their two inputs, in units of their scale s: the point is mid_n + s o, so
+        y = mid + h s o in raw coordinates.  The first layer becomes W / h (rows),
+        b - (c / h) W, and the last W h s, b h s; recall adds the middle.
         """
         c = np.tile(self.center.astype(np.float64), 2)
         h = np.tile(self.half.astype(np.float64), 2)
-        ws = [(w[nets - 1].astype(np.float64), b[nets - 1][:, None, :].astype(np.float64))
-              for w, b in self.layers]
+        ws = [(w.astype(np.float64), b.astype(np.float64)) for w, b in self.layers]
+        n_nets = ws[0][0].shape[0]
+        scale = (np.ones(n_nets) if self.out_scale is None
+                 else np.asarray(self.out_scale, dtype=np.float64).reshape(n_nets))
         w0, b0 = ws[0]
-        ws[0] = (w0 / h[None, :, None], b0 - np.matmul((c / h)[None, None, :], w0))
+        ws[0] = (w0 / h[None, :, None], b0 - np.einsum("i,kio->ko", c / h, w0))
         wl, bl = ws[-1]
-        ws[-1] = (wl * self.half[None, None, :], bl * self.half + self.center)
+        hs = self.half.astype(np.float64)[None, :] * scale[:, None]  # (N, dim)
+        ws[-1] = (wl * hs[:, None, :], bl * hs)
         return [(w.astype(np.float32), b.astype(np.float32)) for w, b in ws]
 
-    # -- batched ----------------------------------------------------------
-    def recall(self, starts, goals, chunk: int = 1024, threads: int | None = None) -> np.ndarray:
-        """(n, dim) starts and goals -> (n, 2^d + 1, dim) paths.
+    def _expert_plan(self):
+        """Per level: the networks of every expert (0-based), their input and target indices."""
+        out = []
+        for nets, ia, ib, it in self._plan:
+            idx = np.concatenate([j * self.m + nets - 1 for j in range(self.experts)])
+            out.append((idx, ia, ib, it))
+        return out
+
+    # -- candidates: every expert's path, batched with BLAS ------------------
+    def candidates(self, starts, goals, chunk: int = 1024, threads: int | None = None) -> np.ndarray:
+        """(n, dim) starts and goals -> (n, K, 2^d + 1, dim): each expert's recalled path.
 
         Chunks of ``chunk`` pairs keep the activations in cache; numpy's matmul
         releases the GIL, so ``threads`` chunks (default: one per core) run at
@@ -83,13 +119,9 @@ class Model:
         not fight over the cores (measured: 0.6 against 1.4 million paths/s).
         """
         threads = threads or os.cpu_count() or 1
-        s = np.atleast_2d(np.asarray(starts, dtype=np.float32))
-        g = np.atleast_2d(np.asarray(goals, dtype=np.float32))
-        if s.shape != g.shape or s.shape[1] != self.dim:
-            raise InputError(f"starts and goals must both have shape (n, {self.dim}); got "
-                             f"{s.shape} and {g.shape}")
+        s, g = self._check_batch(starts, goals)
         n = len(s)
-        out = np.empty((n, 2**self.depth + 1, self.dim), dtype=np.float32)
+        out = np.empty((n, self.experts, 2**self.depth + 1, self.dim), dtype=np.float32)
         spans = [(lo, min(n, lo + chunk)) for lo in range(0, n, chunk)]
 
         def work(span):
@@ -108,31 +140,40 @@ class Model:
                 work(span)
         return out
 
+    def _check_batch(self, starts, goals):
+        s = np.atleast_2d(np.asarray(starts, dtype=np.float32))
+        g = np.atleast_2d(np.asarray(goals, dtype=np.float32))
+        if s.shape != g.shape or s.ndim != 2 or s.shape[1] != self.dim:
+            raise InputError(f"starts and goals must both have shape (n, {self.dim}); got "
+                             f"{s.shape} and {g.shape}")
+        return np.ascontiguousarray(s), np.ascontiguousarray(g)
+
     def _recall_block(self, s, g):
-        """Recall one chunk.  Bias rows are folded into the matrices (a constant-1
-        column rides along), and two ping-pong buffers are reused by every layer:
-        at this size the passes over memory cost more than the arithmetic."""
-        n, dim = len(s), self.dim
-        pts = np.empty((2**self.depth + 1, n, dim), dtype=np.float32)
+        """Recall one chunk for every expert.  Bias rows are folded into the matrices
+        (a constant-1 column rides along), and two ping-pong buffers are reused by every
+        layer: at this size the passes over memory cost more than the arithmetic."""
+        n, dim, e = len(s), self.dim, self.experts
+        pts = np.empty((2**self.depth + 1, e, n, dim), dtype=np.float32)
         pts[0], pts[-1] = s, g
-        k_max = max(len(ia) for _, ia, _, _ in self._levels)
+        k_max = max(len(ia) for _, ia, _, _ in self._plan) * e
         width = max(m.shape[2] for mats, *_ in self._stacked for m in mats)
         bufs = [np.empty(k_max * n * max(width, 2 * dim + 1), dtype=np.float32) for _ in range(2)]
         for (mats, ia, ib, it) in self._stacked:
             k = len(ia)
-            x = bufs[0][:k * n * (2 * dim + 1)].reshape(k, n, 2 * dim + 1)
-            x[:, :, :dim] = pts[ia]
-            x[:, :, dim:2 * dim] = pts[ib]
-            x[:, :, 2 * dim] = 1.0
+            x = bufs[0][:e * k * n * (2 * dim + 1)].reshape(e, k, n, 2 * dim + 1)
+            x[:, :, :, :dim] = pts[ia].transpose(1, 0, 2, 3)
+            x[:, :, :, dim:2 * dim] = pts[ib].transpose(1, 0, 2, 3)
+            x[:, :, :, 2 * dim] = 1.0
+            x = x.reshape(e * k, n, 2 * dim + 1)
             last = len(mats) - 1
             for i, m in enumerate(mats):
-                y = bufs[(i + 1) % 2][:k * n * m.shape[2]].reshape(k, n, m.shape[2])
+                y = bufs[(i + 1) % 2][:e * k * n * m.shape[2]].reshape(e * k, n, m.shape[2])
                 np.matmul(x, m, out=y)
                 if i < last:
                     np.maximum(y, 0, out=y)
                 x = y
-            pts[it] = x
-        return pts.transpose(1, 0, 2)
+            pts[it] = x.reshape(e, k, n, dim).transpose(1, 0, 2, 3) + 0.5 * (pts[ia] + pts[ib])
+        return pts.transpose(2, 1, 0, 3)
 
     def _stack_level(self, ws):
         """Per layer, (k, in + 1, out [+ 1]) matrices: the bias as the last input row."""
@@ -149,68 +190,59 @@ class Model:
             mats.append(m)
         return mats
 
-    # -- one query --------------------------------------------------------
-    def _fuse_level(self, ws, ia, ib, it):
-        """One level as a chain of plain 2D matrices acting on the whole point vector.
+    # -- verified answers: compiled, one query or many ---------------------
+    def plan(self, starts, goals):
+        """Verified recall of many queries: (paths (n, 2^d + 1, dim), verified (n,), expert (n,)).
 
-        The state is v = [all 2^d + 1 points, flattened | 1].  The first matrix
-        gathers each network's two input points itself; hidden layers are block
-        diagonal with a constant-1 unit carrying the bias (relu(1) = 1); the last
-        matrix scatters each network's output into its point's slots, so a level
-        is ``v += relu(...relu(v @ A0)... ) @ A_last``: two numpy calls a layer.
+        Each path is the shortest of the experts' candidates that is exactly
+        collision-free against the real obstacles (``verified`` True); where no
+        candidate is, the shortest candidate, with ``verified`` False (repair it).
         """
-        dim, k = self.dim, len(ia)
-        n_v = (2**self.depth + 1) * dim + 1
-        mats = []
-        last = len(ws) - 1
-        for li, (w, b) in enumerate(ws):
-            n_in, n_out = w.shape[1], w.shape[2]
-            rows = n_v if li == 0 else k * n_in + 1
-            cols = n_v if li == last else k * n_out + 1
-            m = np.zeros((rows, cols), dtype=np.float32)
-            for j in range(k):
-                if li == 0:
-                    src = np.r_[ia[j] * dim:(ia[j] + 1) * dim, ib[j] * dim:(ib[j] + 1) * dim]
-                else:
-                    src = np.arange(j * n_in, (j + 1) * n_in)
-                dst = (np.arange(it[j] * dim, (it[j] + 1) * dim) if li == last
-                       else np.arange(j * n_out, (j + 1) * n_out))
-                m[np.ix_(src, dst)] = w[j]
-                m[rows - 1, dst] = b[j, 0]
-            if li != last:
-                m[rows - 1, cols - 1] = 1.0  # keep the constant-1 unit alive
-            mats.append(m)
-        return mats
+        from .fastpath import _plan_many
+
+        s, g = self._check_batch(starts, goals)
+        n = len(s)
+        out = np.empty((n, 2**self.depth + 1, self.dim), dtype=np.float32)
+        chosen = np.empty(n, dtype=np.int64)
+        verified = np.empty(n, dtype=np.bool_)
+        if n:
+            _plan_many(self._ws, self._bs, self.experts, self.depth, s, g, *self.obstacles.args(),
+                       out, chosen, verified)
+        return out, verified, chosen
 
     def _buffers(self):
-        """Per-thread scratch for :meth:`recall_one`, allocated once: fixed addresses keep
-        its timing steady (fresh temporaries made it swing between 23 and 40 us)."""
+        """Per-thread scratch for :meth:`plan_one`, allocated once: fixed addresses keep
+        its timing steady."""
         bufs = getattr(self._tls, "bufs", None)
         if bufs is None:
-            n_v = (2**self.depth + 1) * self.dim + 1
-            bufs = (np.zeros(n_v, dtype=np.float32),
-                    [[np.empty(m.shape[1], dtype=np.float32) for m in mats] for mats in self._single])
+            m = 2**self.depth + 1
+            bufs = (np.empty((self.experts, m, self.dim), dtype=np.float32),
+                    np.empty((m, self.dim), dtype=np.float32),
+                    np.empty(self.dim, dtype=np.float32), np.empty(self.dim, dtype=np.float32))
             self._tls.bufs = bufs
         return bufs
 
+    def plan_one(self, start, goal):
+        """One verified query: (path (2^d + 1, dim), verified), in one compiled call."""
+        from .fastpath import _plan_one
+
+        cand, out, s, g = self._buffers()
+        s[:] = start
+        g[:] = goal
+        _, ok = _plan_one(self._ws, self._bs, self.experts, self.depth, s, g,
+                          *self.obstacles.args(), cand, out)
+        return out.copy(), bool(ok)
+
+    def recall(self, starts, goals, chunk: int = 1024, threads: int | None = None) -> np.ndarray:
+        """(n, dim) -> (n, 2^d + 1, dim): the network's answer, no planner involved
+        (with K = 1 the one hierarchy's path; otherwise :meth:`plan`'s choice)."""
+        if self.experts == 1:
+            return self.candidates(starts, goals, chunk, threads)[:, 0]
+        return self.plan(starts, goals)[0]
+
     def recall_one(self, start, goal) -> np.ndarray:
-        """One path, (2^d + 1, dim), with as few numpy calls as possible."""
-        dim = self.dim
-        v, outs = self._buffers()
-        v[:] = 0.0
-        v[:dim] = start
-        v[-1 - dim:-1] = goal
-        v[-1] = 1.0
-        for mats, bufs in zip(self._single, outs):
-            h = v
-            last = len(mats) - 1
-            for i, (m, out) in enumerate(zip(mats, bufs)):
-                np.dot(h, m, out=out)
-                if i < last:
-                    np.maximum(out, 0, out=out)
-                h = out
-            v += h
-        return v[:-1].reshape(-1, dim).copy()
+        """One path, (2^d + 1, dim): :meth:`plan_one`'s answer."""
+        return self.plan_one(start, goal)[0]
 
     # -- checked entry point for users -----------------------------------
     def recall_checked(self, start, goal) -> np.ndarray:
@@ -234,6 +266,17 @@ class Model:
                     raise InputError(f"--{name} {p.tolist()} lies inside an obstacle of "
                                      f"environment '{env.name}'")
         return self.recall_one(s, g).astype(float)
+
+
+def _bounds_only(model):
+    """Obstacles of a model without an environment: none; the check covers the bounds."""
+    from types import SimpleNamespace
+
+    from .env import Region
+    from .fastpath import Obstacles
+
+    bounds = Region(tuple(map(float, model.low)), tuple(map(float, model.high)))
+    return Obstacles(SimpleNamespace(dimension=model.dim, obstacles=(), bounds=bounds))
 
 
 def weights_digest(path: Path) -> str:
@@ -273,4 +316,6 @@ def load_model(model_dir: Path) -> Model:
     norm = card["normalisation"]
     return Model(depth=card["depth"], dim=card["dimension"], low=np.asarray(norm["low"], float),
                  high=np.asarray(norm["high"], float), layers=layers, card=card,
-                 env_json=json.dumps(card["environment"]) if card.get("environment") else None)
+                 env_json=json.dumps(card["environment"]) if card.get("environment") else None,
+                 experts=int(card.get("experts", 1)),
+                 out_scale=state.get("out_scale"))

@@ -55,6 +55,47 @@ class MidpointData:
         return np.searchsorted(self.pair_ids, ids)
 
 
+def route_clusters(x: np.ndarray, y: np.ndarray, k: int, seed: int, iters: int = 30) -> np.ndarray:
+    """A first route label per pair, for the experts' winner-takes-all training to start from.
+
+    Each pair is described by how far every node's target lies from the middle of its
+    two inputs (normalised: (M, N, 2 dim) inputs, (M, N, dim) targets), i.e. by which
+    way the path bends where; k-means (k-means++ seeding, seeded) groups the pairs.
+    """
+    n = x.shape[1]
+    if k <= 1 or n == 0:
+        return np.zeros(n, dtype=np.int64)
+    dim = y.shape[2]
+    feats = (y - (x[..., :dim] + x[..., dim:]) / 2).transpose(1, 0, 2).reshape(n, -1)
+    rng = np.random.default_rng(seed)
+    centres = [feats[rng.integers(n)]]
+    for _ in range(1, k):
+        d2 = np.min([((feats - c) ** 2).sum(1) for c in centres], axis=0)
+        total = d2.sum()
+        centres.append(feats[rng.choice(n, p=d2 / total)] if total > 0 else feats[rng.integers(n)])
+    centres = np.array(centres)
+    for _ in range(iters):
+        label = ((feats[:, None, :] - centres[None]) ** 2).sum(2).argmin(1)
+        for j in range(k):
+            if (label == j).any():
+                centres[j] = feats[label == j].mean(0)
+    return label.astype(np.int64)
+
+
+def offset_targets(xn: np.ndarray, yn: np.ndarray, rows: np.ndarray):
+    """Each network's target as an offset from the middle of its two inputs, in units of
+    the offset's RMS over the training rows: (targets (M, N, dim), scale (M,)).
+
+    Deep levels then learn small corrections at the same loss scale as N1, instead of
+    re-deriving points that lie almost on their chord (measured: better precision at
+    every level)."""
+    dim = yn.shape[2]
+    off = yn - (xn[..., :dim] + xn[..., dim:]) / 2
+    scale = np.sqrt((off[:, rows] ** 2).mean(axis=(1, 2))) if len(rows) else np.ones(len(yn))
+    scale = np.maximum(scale, 1e-6)
+    return off / scale[:, None, None], scale
+
+
 def normalise(points: np.ndarray, env: Environment) -> np.ndarray:
     low = np.asarray(env.bounds.low)
     high = np.asarray(env.bounds.high)

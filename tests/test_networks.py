@@ -108,7 +108,7 @@ def _reference_recall(model, s, g):
     def net(k, a, b):
         x = np.concatenate([a, b])[None, None, :]
         one = [(w[k - 1:k], b_[k - 1:k]) for w, b_ in model.layers]
-        return forward_numpy(one, x)[0, 0]
+        return (a + b) / 2 + forward_numpy(one, x)[0, 0]  # an offset from the chord's middle
 
     def fill(k, lo, hi):
         if hi - lo < 2:

@@ -1,0 +1,335 @@
+"""Compiled kernels for verified recall: the hierarchy's forward pass and the exact
+segment tests, one query or many, in a few microseconds.
+
+At this size a recall is a few thousand multiply-adds; numpy spends more time
+dispatching its ~50 calls per query than computing (FINDINGS.md: 24 us for
+depth 3).  numba compiles the whole query (every expert's hierarchy, the
+candidate lengths, the exact check of each candidate against the real
+obstacles, the choice) into one call.  The kernels are cached on disk
+(``cache=True``), so only the first use on a machine pays the compile.
+
+Conventions (shared with :mod:`pipeline.recall`):
+
+* ``Ws[l]`` (N, in, out) and ``bs[l]`` (N, out) are layer l of all N = K * M
+  networks, float32, normalisation already folded in; network ``j * M + k - 1``
+  is node k (heap order) of expert j.
+* Obstacles are closed sets (touching collides), as in :mod:`pipeline.geometry`:
+  boxes ``(nb, dim)`` low/high, spheres ``(ns, dim)`` centres and squared radii.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(cache=True, nogil=True)
+def _net(Ws, bs, net, x, bufs):
+    """Forward network ``net`` on input x (n_in,); returns the output buffer view."""
+    n_layers = len(Ws)
+    cur = x
+    for li in range(n_layers):
+        W = Ws[li][net]
+        b = bs[li][net]
+        n_in = W.shape[0]
+        n_out = W.shape[1]
+        out = bufs[li % 2, :n_out]
+        for j in range(n_out):
+            out[j] = b[j]
+        for i in range(n_in):
+            xi = cur[i]
+            if xi != 0.0:
+                for j in range(n_out):
+                    out[j] += xi * W[i, j]
+        if li < n_layers - 1:
+            for j in range(n_out):
+                if out[j] < 0.0:
+                    out[j] = 0.0
+        cur = out
+    return cur
+
+
+@njit(cache=True, nogil=True)
+def _recall_expert(Ws, bs, expert, depth, start, goal, pts, x, bufs):
+    """Fill pts (2^depth + 1, dim) with expert ``expert``'s hierarchical recall.
+
+    Every network predicts its point as an offset from the middle of its two
+    inputs (the scale folded into its last layer), so a point that lies on the
+    chord costs the network nothing."""
+    dim = start.shape[0]
+    m = 1 << depth
+    n_nets = m - 1
+    for c in range(dim):
+        pts[0, c] = start[c]
+        pts[m, c] = goal[c]
+    for level in range(1, depth + 1):
+        n = 1 << (level - 1)
+        step = m // n
+        for i in range(n):
+            a = i * step
+            b = a + step
+            t = a + step // 2
+            for c in range(dim):
+                x[c] = pts[a, c]
+                x[dim + c] = pts[b, c]
+            y = _net(Ws, bs, expert * n_nets + n + i - 1, x, bufs)
+            for c in range(dim):
+                pts[t, c] = 0.5 * (x[c] + x[dim + c]) + y[c]
+
+
+@njit(cache=True, nogil=True)
+def _segment_hits(p, q, box_lo, box_hi, sph_c, sph_r2):
+    """Does segment p->q (float64) meet any obstacle?  Exact slab / closest-point tests."""
+    dim = p.shape[0]
+    for o in range(box_lo.shape[0]):
+        t0 = 0.0
+        t1 = 1.0
+        hit = True
+        for i in range(dim):
+            d = q[i] - p[i]
+            lo = box_lo[o, i]
+            hi = box_hi[o, i]
+            if d == 0.0:
+                if p[i] < lo or p[i] > hi:
+                    hit = False
+                    break
+                continue
+            ta = (lo - p[i]) / d
+            tb = (hi - p[i]) / d
+            if ta > tb:
+                ta, tb = tb, ta
+            if ta > t0:
+                t0 = ta
+            if tb < t1:
+                t1 = tb
+            if t0 > t1:
+                hit = False
+                break
+        if hit:
+            return True
+    if sph_c.shape[0]:
+        dd = 0.0
+        for i in range(dim):
+            dd += (q[i] - p[i]) ** 2
+        for o in range(sph_c.shape[0]):
+            t = 0.0
+            if dd > 0.0:
+                for i in range(dim):
+                    t += (sph_c[o, i] - p[i]) * (q[i] - p[i])
+                t /= dd
+                t = min(1.0, max(0.0, t))
+            s = 0.0
+            for i in range(dim):
+                s += (p[i] + t * (q[i] - p[i]) - sph_c[o, i]) ** 2
+            if s <= sph_r2[o]:
+                return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _path_free(pts, low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
+    """Every vertex inside the bounds and no segment meeting an obstacle."""
+    m, dim = pts.shape
+    for v in range(m):
+        for c in range(dim):
+            if pts[v, c] < low[c] or pts[v, c] > high[c]:
+                return False
+    for v in range(m - 1):
+        for c in range(dim):
+            p[c] = pts[v, c]
+            q[c] = pts[v + 1, c]
+        if _segment_hits(p, q, box_lo, box_hi, sph_c, sph_r2):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _length(pts):
+    total = 0.0
+    for v in range(pts.shape[0] - 1):
+        s = 0.0
+        for c in range(pts.shape[1]):
+            s += (np.float64(pts[v + 1, c]) - np.float64(pts[v, c])) ** 2
+        total += np.sqrt(s)
+    return total
+
+
+@njit(cache=True, nogil=True)
+def _plan_one(Ws, bs, n_experts, depth, start, goal, low, high, box_lo, box_hi, sph_c, sph_r2,
+              cand, out):
+    """Recall every expert into cand (K, m, dim); copy the shortest collision-free one
+    into out (m, dim).  Returns (chosen expert, verified); unverified: the shortest."""
+    dim = start.shape[0]
+    width = 2 * dim
+    for W in Ws:
+        width = max(width, W.shape[2])
+    bufs = np.empty((2, width), dtype=np.float32)
+    x = np.empty(2 * dim, dtype=np.float32)
+    lengths = np.empty(n_experts)
+    for e in range(n_experts):
+        _recall_expert(Ws, bs, e, depth, start, goal, cand[e], x, bufs)
+        lengths[e] = _length(cand[e])
+    order = np.argsort(lengths)
+    p = np.empty(dim)
+    q = np.empty(dim)
+    pts64 = np.empty((cand.shape[1], dim))
+    chosen = order[0]
+    verified = False
+    for r in range(n_experts):
+        e = order[r]
+        for v in range(cand.shape[1]):
+            for c in range(dim):
+                pts64[v, c] = cand[e, v, c]
+        if _path_free(pts64, low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
+            chosen = e
+            verified = True
+            break
+    out[:, :] = cand[chosen]
+    return chosen, verified
+
+
+@njit(cache=True, parallel=True)
+def _plan_many(Ws, bs, n_experts, depth, starts, goals, low, high, box_lo, box_hi, sph_c, sph_r2,
+               out, chosen, verified):
+    n = starts.shape[0]
+    m = out.shape[1]
+    dim = starts.shape[1]
+    for i in prange(n):
+        cand = np.empty((n_experts, m, dim), dtype=np.float32)
+        e, ok = _plan_one(Ws, bs, n_experts, depth, starts[i], goals[i], low, high, box_lo, box_hi,
+                          sph_c, sph_r2, cand, out[i])
+        chosen[i] = e
+        verified[i] = ok
+
+
+@njit(cache=True, parallel=True)
+def _paths_free(paths, low, high, box_lo, box_hi, sph_c, sph_r2, free):
+    n, m, dim = paths.shape
+    for i in prange(n):
+        p = np.empty(dim)
+        q = np.empty(dim)
+        free[i] = _path_free(paths[i], low, high, box_lo, box_hi, sph_c, sph_r2, p, q)
+
+
+class Obstacles:
+    """An environment's real obstacles and bounds as the kernels' arrays."""
+
+    def __init__(self, env):
+        from .geometry import Box, Sphere
+
+        dim = env.dimension
+        boxes = [o for o in env.obstacles if isinstance(o, Box)]
+        spheres = [o for o in env.obstacles if isinstance(o, Sphere)]
+        self.low = np.asarray(env.bounds.low, dtype=np.float64)
+        self.high = np.asarray(env.bounds.high, dtype=np.float64)
+        self.box_lo = np.asarray([b.low for b in boxes], dtype=np.float64).reshape(-1, dim)
+        self.box_hi = np.asarray([b.high for b in boxes], dtype=np.float64).reshape(-1, dim)
+        self.sph_c = np.asarray([s.center for s in spheres], dtype=np.float64).reshape(-1, dim)
+        self.sph_r2 = np.asarray([s.radius ** 2 for s in spheres], dtype=np.float64)
+
+    def args(self):
+        return self.low, self.high, self.box_lo, self.box_hi, self.sph_c, self.sph_r2
+
+    def paths_free(self, paths: np.ndarray) -> np.ndarray:
+        """Per path (n, m, dim): inside the bounds and clear of every obstacle (exact)."""
+        paths = np.ascontiguousarray(paths, dtype=np.float64)
+        free = np.empty(len(paths), dtype=np.bool_)
+        if len(paths):
+            _paths_free(paths, *self.args(), free)
+        return free
+
+
+# ---------------------------------------------------------------------------
+# route consensus: one route per region of endpoints
+
+
+@njit(cache=True, parallel=True)
+def knn(feats, k):
+    """Indices (n, k) of each row's k nearest other rows (squared Euclidean), brute force."""
+    n = feats.shape[0]
+    k = min(k, n - 1)
+    out = np.empty((n, k), dtype=np.int64)
+    for i in prange(n):
+        d = np.empty(n)
+        for j in range(n):
+            s = 0.0
+            for c in range(feats.shape[1]):
+                s += (feats[i, c] - feats[j, c]) ** 2
+            d[j] = s
+        d[i] = np.inf
+        out[i] = np.argsort(d)[:k]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _poly_length(v, n):
+    total = 0.0
+    for a in range(n - 1):
+        s = 0.0
+        for c in range(v.shape[1]):
+            s += (v[a + 1, c] - v[a, c]) ** 2
+        total += np.sqrt(s)
+    return total
+
+
+@njit(cache=True, nogil=True)
+def _shortcut(v, n, out, low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
+    """Greedy shortcut of the free polyline v[:n]: from each vertex jump to the farthest
+    vertex a free segment reaches.  Writes out, returns its vertex count."""
+    dim = v.shape[1]
+    for c in range(dim):
+        out[0, c] = v[0, c]
+    m = 1
+    i = 0
+    while i < n - 1:
+        j = n - 1
+        while j > i + 1:
+            for c in range(dim):
+                p[c] = v[i, c]
+                q[c] = v[j, c]
+            if not _segment_hits(p, q, box_lo, box_hi, sph_c, sph_r2):
+                break
+            j -= 1
+        for c in range(dim):
+            out[m, c] = v[j, c]
+        m += 1
+        i = j
+    return m
+
+
+@njit(cache=True, parallel=True)
+def consensus_round(verts, counts, nn, low, high, box_lo, box_hi, sph_c, sph_r2, out, out_counts,
+                    source, min_gain):
+    """One round: each pair takes the shortest of its own path and its neighbours' routes
+    moved onto its endpoints (their interior vertices between its start and goal), where
+    that is exactly free of the (inflated) obstacles, shortcut greedily.  ``source[i]`` is
+    the neighbour whose route pair i took, or -1 where it kept its own."""
+    n, l_max, dim = verts.shape
+    for i in prange(n):
+        cand = np.empty((l_max, dim))
+        short = np.empty((l_max, dim))
+        p = np.empty(dim)
+        q = np.empty(dim)
+        best_len = _poly_length(verts[i], counts[i])
+        out[i, :counts[i]] = verts[i, :counts[i]]
+        out_counts[i] = counts[i]
+        source[i] = -1
+        for r in range(nn.shape[1]):
+            j = nn[i, r]
+            m = counts[j]
+            for c in range(dim):
+                cand[0, c] = verts[i, 0, c]
+                cand[m - 1, c] = verts[i, counts[i] - 1, c]
+            for a in range(1, m - 1):
+                cand[a] = verts[j, a]
+            if _poly_length(cand, m) >= best_len * (1.0 - min_gain):
+                continue
+            if not _path_free(cand[:m], low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
+                continue
+            m2 = _shortcut(cand, m, short, low, high, box_lo, box_hi, sph_c, sph_r2, p, q)
+            if _poly_length(short, m2) >= best_len * (1.0 - min_gain):
+                continue
+            best_len = _poly_length(short, m2)
+            out[i, :m2] = short[:m2]
+            out_counts[i] = m2
+            source[i] = j
