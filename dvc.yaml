@@ -8,7 +8,6 @@ stages:
     cmd: python -m stages.sample
     deps:
       - ${env}
-      - stages/sample.py
       - pipeline/artifacts.py
       - pipeline/env.py
       - pipeline/errors.py
@@ -20,6 +19,7 @@ stages:
       - pipeline/seeds.py
       - pipeline/stage_main.py
       - stages/__init__.py
+      - stages/sample.py
     params:
       - seed
       - sample
@@ -31,7 +31,6 @@ stages:
     deps:
       - ${env}
       - data/endpoints.parquet
-      - stages/plan.py
       - pipeline/artifacts.py
       - pipeline/env.py
       - pipeline/errors.py
@@ -48,6 +47,7 @@ stages:
       - pipeline/worker.py
       - pipeline/worker_preload.py
       - stages/__init__.py
+      - stages/plan.py
     params:
       - seed
       - plan
@@ -61,7 +61,6 @@ stages:
     deps:
       - ${env}
       - data/paths_raw.parquet
-      - stages/filter.py
       - pipeline/artifacts.py
       - pipeline/env.py
       - pipeline/errors.py
@@ -71,6 +70,7 @@ stages:
       - pipeline/progress.py
       - pipeline/stage_main.py
       - stages/__init__.py
+      - stages/filter.py
     params:
       - filter
     outs:
@@ -83,7 +83,6 @@ stages:
     deps:
       - ${env}
       - data/paths_filtered.parquet
-      - stages/smooth.py
       - pipeline/artifacts.py
       - pipeline/env.py
       - pipeline/errors.py
@@ -99,6 +98,7 @@ stages:
       - pipeline/worker.py
       - pipeline/worker_preload.py
       - stages/__init__.py
+      - stages/smooth.py
     params:
       - seed
       - plan
@@ -111,17 +111,19 @@ stages:
     deps:
       - ${env}
       - data/paths_smooth.parquet
-      - stages/midpoints.py
       - pipeline/artifacts.py
       - pipeline/dataset.py
       - pipeline/env.py
       - pipeline/errors.py
+      - pipeline/fastpath.py
       - pipeline/geometry.py
       - pipeline/params.py
       - pipeline/paths.py
       - pipeline/progress.py
+      - pipeline/routes.py
       - pipeline/stage_main.py
       - stages/__init__.py
+      - stages/midpoints.py
     params:
       - midpoints
     outs:
@@ -132,10 +134,10 @@ stages:
     deps:
       - ${env}
       - data/midpoints.parquet
-      - stages/train.py
       - pipeline/artifacts.py
       - pipeline/env.py
       - pipeline/errors.py
+      - pipeline/fastpath.py
       - pipeline/geometry.py
       - pipeline/hashing.py
       - pipeline/nets.py
@@ -148,6 +150,7 @@ stages:
       - pipeline/stage_main.py
       - pipeline/training.py
       - stages/__init__.py
+      - stages/train.py
     params:
       - seed
       - train
@@ -163,11 +166,12 @@ stages:
       - data/midpoints.parquet
       - models/lmln
       - reports/train_timing.json
-      - stages/evaluate.py
       - pipeline/artifacts.py
+      - pipeline/dataset.py
       - pipeline/env.py
       - pipeline/errors.py
       - pipeline/evaluation.py
+      - pipeline/fastpath.py
       - pipeline/geometry.py
       - pipeline/mcap_export.py
       - pipeline/nets.py
@@ -179,6 +183,7 @@ stages:
       - pipeline/progress.py
       - pipeline/recall.py
       - pipeline/repair.py
+      - pipeline/sampling.py
       - pipeline/seeds.py
       - pipeline/smoothing.py
       - pipeline/stage_main.py
@@ -186,6 +191,7 @@ stages:
       - pipeline/worker.py
       - pipeline/worker_preload.py
       - stages/__init__.py
+      - stages/evaluate.py
     params:
       - seed
       - smooth

@@ -24,7 +24,12 @@ smooth:
   keep: shortest       # per pair, the shortest smoothed restart
 
 midpoints:
-  depth: 3             # 2^3 - 1 = 7 networks, 9-point paths (the paper: depth 2)
+  depth: auto          # the smallest depth whose points keep the paths clear (the paper: 2)
+  max_depth: 6         # auto chooses at most this (2^6 - 1 = 63 networks)
+  oracle_target: 0.995 # share of the dataset's paths that must stay clear at that depth
+  clearance: 0.5       # ... by half the inflation, so that a near miss of the network still clears
+  consensus_rounds: 10 # neighbouring pairs share routes: one route per region of endpoints
+  neighbours: 12
 
 train:
   n_test: 100
@@ -36,6 +41,8 @@ train:
   max_epochs: 300
   patience: 0
   lr_decay: false
+  experts: 4           # K hierarchies trained winner-takes-all; recall keeps the shortest clear path
+  expert_levels: 2     # ... each with its own top 2 levels (where routes part); deeper ones shared
 
 evaluate:
   planner: RRT
@@ -43,6 +50,7 @@ evaluate:
   time_limit: 10.0
   recall_repeats: 200
   plot_paths: 20
+  extra_queries: 0     # fresh query pairs beside the test pairs (bench/suite.py uses 400)
 
 # How to run, not what to compute: no stage depends on these.
 resources:

@@ -118,18 +118,49 @@ def _point(text: str, name: str):
 @click.option("--start", required=True, help="Start point, comma-separated (e.g. -0.8,0.8).")
 @click.option("--goal", required=True, help="Goal point, comma-separated.")
 @click.option("--json", "as_json", is_flag=True, help="Print the path as JSON.")
-def recall(model_dir, start, goal, as_json):
-    """Recall a whole path from the trained networks, in microseconds."""
+@click.option("--repair", is_flag=True,
+              help="If no recalled candidate is collision-free, replan its failing segments with OMPL.")
+def recall(model_dir, start, goal, as_json, repair):
+    """Recall a whole path from the trained networks, in microseconds, verified exactly
+    against the obstacles: prints the path, then (on stderr) whether it is collision-free."""
     from .recall import load_model
 
     model = load_model(Path(model_dir))
     s, g = _point(start, "start"), _point(goal, "goal")
-    path = model.recall_checked(s, g)
+    path, verified = model.recall_checked(s, g)
+    how = "network" if verified else "none"
+    if not verified and repair:
+        path, how = _repair_one(model, path)
+        verified = how != "failed"
     if as_json:
-        click.echo(json.dumps({"path": path.tolist()}))
+        click.echo(json.dumps({"path": path.tolist(), "verified": bool(verified), "source": how}))
     else:
         for p in path:
             click.echo(" ".join(f"{v:.6f}" for v in p))
+        click.echo("verified: collision-free" if verified else
+                   "not verified: the recalled path collides; use --repair to replan it", err=True)
+    if not verified:
+        sys.exit(1)
+
+
+def _repair_one(model, path):
+    """Replan the failing segments of one recalled path in a worker process (OMPL)."""
+    import numpy as np
+
+    from .params import Resources
+    from .parallel import run_chunks
+    from .repair import repair_chunk
+
+    if model.env is None:
+        raise InputError("--repair: the model card names no environment to plan in")
+    job = {"op": repair_chunk, "env": model.env.canonical_json(), "seed": 1,
+           "planner": {"planner": "RRT", "max_checks": 20000, "time_limit": 10.0},
+           "steps": ["reduce_vertices", "partial_shortcut", "simplify_max"],
+           "items": [(0, path.tolist(), [])], "chunk": "recall-repair"}
+    for result in run_chunks([job], Resources(n_jobs=1, backend="local"), "recall: repair"):
+        for _pid, repaired, how, _s in result:
+            return np.asarray(repaired, float).reshape(-1, model.dim), how
+    return path, "failed"
 
 
 @main.command()

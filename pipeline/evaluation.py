@@ -11,7 +11,9 @@ from .geometry import path_collisions
 
 METRIC_KEYS = ("n_test", "collision_free_rate", "collision_free_rate_repaired",
                "path_length_ratio_median", "recall_us_per_path", "rrt_ms_per_path",
-               "speedup_vs_rrt", "train_seconds")
+               "speedup_vs_rrt", "train_seconds", "oracle_collision_free_rate",
+               "verified_us_per_path", "verified_us_p95", "speedup_verified_vs_rrt", "n_queries",
+               "depth")
 
 
 def collides(paths_arr: np.ndarray, env) -> np.ndarray:
@@ -25,31 +27,57 @@ def path_ok(path: np.ndarray, env) -> bool:
 
 
 def time_recall(model, starts, goals, repeats: int) -> dict:
-    """Single-query time and batched throughput, measured here, now.
+    """Per-query time of a verified recall (:meth:`Model.plan_one`) and batched throughput
+    (:meth:`Model.plan`), measured here, now.
 
-    The single-query figure is the best, over rounds spread in time, of the
-    median over the test queries of one round: robust to another process taking
-    the core for a while (the machines are shared), honest about the typical
-    query.
+    Each query's time is its best over rounds spread in time (robust to another
+    process taking the core for a while: the machines are shared); the median and
+    p95 are taken over the queries.
     """
     n = len(starts)
-    rounds = []
+    best = np.full(n, np.inf)
+    for i in range(min(n, 20)):
+        model.plan_one(starts[i], goals[i])  # warm-up (and the kernels' first load)
     for _ in range(max(3, repeats // 10)):
-        time.sleep(0.05)  # spread the rounds over a second: a neighbour's burst spoils a few, not all
-        times = []
+        time.sleep(0.02)  # spread the rounds: a neighbour's burst spoils a few, not all
         for i in range(n):
             t0 = time.perf_counter()
-            model.recall_one(starts[i], goals[i])
-            times.append(time.perf_counter() - t0)
-        rounds.append(float(np.median(times)))
-    reps = max(1, repeats // 10)
-    big_s = np.repeat(starts, max(1, 100_000 // n), axis=0)
-    big_g = np.repeat(goals, max(1, 100_000 // n), axis=0)
-    model.recall(big_s[:1000], big_g[:1000])  # warm-up
-    best = 0.0
+            model.plan_one(starts[i], goals[i])
+            best[i] = min(best[i], time.perf_counter() - t0)
+    reps = max(1, repeats // 20)
+    big_s = np.repeat(starts, max(1, 100_000 // max(n, 1)), axis=0)
+    big_g = np.repeat(goals, max(1, 100_000 // max(n, 1)), axis=0)
+    model.plan(big_s[:1000], big_g[:1000])  # warm-up
+    rate = 0.0
     for _ in range(reps):
         t0 = time.perf_counter()
-        model.recall(big_s, big_g)
-        best = max(best, len(big_s) / (time.perf_counter() - t0))
-    return {"single_us_median": min(rounds) * 1e6, "batch_paths_per_s": best,
-            "batch_size": int(len(big_s))}
+        model.plan(big_s, big_g)
+        rate = max(rate, len(big_s) / (time.perf_counter() - t0))
+    return {"per_query_s": best, "single_us_median": float(np.median(best)) * 1e6,
+            "batch_paths_per_s": rate, "batch_size": int(len(big_s))}
+
+
+def failure_reasons(verified, oracle_ok, deviation, tolerance) -> list:
+    """Why each query the network could not answer failed.
+
+    * ``corner_cut``: the query's own reference path, at the model's 2^d + 1 points,
+      collides too: too few points, deepen the hierarchy (``midpoints.max_depth``);
+    * ``route``: the reference passes, but the recalled path strays from it by more
+      than ``tolerance`` (the inflation): a wrong or averaged route, a model problem;
+    * ``imprecise``: near the reference, yet colliding: the network's error is larger
+      than the clearance;
+    * ``no_reference``: RRT found no path for this query, so there is nothing to compare.
+    """
+    out = []
+    for ok, o_ok, dev in zip(verified, oracle_ok, deviation):
+        if ok:
+            out.append("")
+        elif o_ok is None:
+            out.append("no_reference")
+        elif not o_ok:
+            out.append("corner_cut")
+        elif dev > tolerance:
+            out.append("route")
+        else:
+            out.append("imprecise")
+    return out

@@ -10,9 +10,11 @@ obstacles, the choice) into one call.  The kernels are cached on disk
 
 Conventions (shared with :mod:`pipeline.recall`):
 
-* ``Ws[l]`` (N, in, out) and ``bs[l]`` (N, out) are layer l of all N = K * M
-  networks, float32, normalisation already folded in; network ``j * M + k - 1``
-  is node k (heap order) of expert j.
+* ``Ws[l]`` (N, in, out) and ``bs[l]`` (N, out) are layer l of all networks,
+  float32, normalisation already folded in.  Node k (heap order, 1-based) of
+  expert j is network ``j * E + k - 1`` for the E top nodes that every expert has
+  its own copy of, and the shared ``K * E + k - 1 - E`` below them
+  (:func:`pipeline.nets.network_layout`).
 * Obstacles are closed sets (touching collides), as in :mod:`pipeline.geometry`:
   boxes ``(nb, dim)`` low/high, spheres ``(ns, dim)`` centres and squared radii.
 """
@@ -50,19 +52,16 @@ def _net(Ws, bs, net, x, bufs):
 
 
 @njit(cache=True, nogil=True)
-def _recall_expert(Ws, bs, expert, depth, start, goal, pts, x, bufs):
-    """Fill pts (2^depth + 1, dim) with expert ``expert``'s hierarchical recall.
+def _recall_levels(Ws, bs, expert, n_experts, m_e, depth, lvl_from, lvl_to, pts, x, bufs):
+    """Fill the points of levels lvl_from..lvl_to of pts (2^depth + 1, dim) with expert
+    ``expert``'s hierarchical recall (pts[0], pts[-1] and the levels above already set).
 
     Every network predicts its point as an offset from the middle of its two
     inputs (the scale folded into its last layer), so a point that lies on the
     chord costs the network nothing."""
-    dim = start.shape[0]
+    dim = pts.shape[1]
     m = 1 << depth
-    n_nets = m - 1
-    for c in range(dim):
-        pts[0, c] = start[c]
-        pts[m, c] = goal[c]
-    for level in range(1, depth + 1):
+    for level in range(lvl_from, lvl_to + 1):
         n = 1 << (level - 1)
         step = m // n
         for i in range(n):
@@ -72,7 +71,9 @@ def _recall_expert(Ws, bs, expert, depth, start, goal, pts, x, bufs):
             for c in range(dim):
                 x[c] = pts[a, c]
                 x[dim + c] = pts[b, c]
-            y = _net(Ws, bs, expert * n_nets + n + i - 1, x, bufs)
+            node = n + i  # heap order, 1-based
+            net = expert * m_e + node - 1 if node <= m_e else n_experts * m_e + node - 1 - m_e
+            y = _net(Ws, bs, net, x, bufs)
             for c in range(dim):
                 pts[t, c] = 0.5 * (x[c] + x[dim + c]) + y[c]
 
@@ -155,49 +156,75 @@ def _length(pts):
 
 
 @njit(cache=True, nogil=True)
-def _plan_one(Ws, bs, n_experts, depth, start, goal, low, high, box_lo, box_hi, sph_c, sph_r2,
+def _coarse_length(pts, stride):
+    total = 0.0
+    for v in range(0, pts.shape[0] - stride, stride):
+        s = 0.0
+        for c in range(pts.shape[1]):
+            s += (np.float64(pts[v + stride, c]) - np.float64(pts[v, c])) ** 2
+        total += np.sqrt(s)
+    return total
+
+
+@njit(cache=True, nogil=True)
+def _plan_one(Ws, bs, n_experts, m_e, depth, start, goal, low, high, box_lo, box_hi, sph_c, sph_r2,
               cand, out):
-    """Recall every expert into cand (K, m, dim); copy the shortest collision-free one
-    into out (m, dim).  Returns (chosen expert, verified); unverified: the shortest."""
+    """Answer one query into out (m, dim); returns (chosen expert, verified).
+
+    Every expert recalls its own top levels (where routes part); the candidates are
+    then completed with the shared deeper levels in order of their coarse length, and
+    the first that is exactly collision-free against the obstacles is the answer, so
+    the usual query completes one candidate, not K.  If none is, the shortest
+    completed candidate is returned, unverified."""
     dim = start.shape[0]
+    m = 1 << depth
     width = 2 * dim
     for W in Ws:
         width = max(width, W.shape[2])
     bufs = np.empty((2, width), dtype=np.float32)
     x = np.empty(2 * dim, dtype=np.float32)
-    lengths = np.empty(n_experts)
+    top = 0
+    while (1 << (top + 1)) - 1 <= m_e and top < depth:
+        top += 1
+    coarse = np.empty(n_experts)
     for e in range(n_experts):
-        _recall_expert(Ws, bs, e, depth, start, goal, cand[e], x, bufs)
-        lengths[e] = _length(cand[e])
-    order = np.argsort(lengths)
+        for c in range(dim):
+            cand[e, 0, c] = start[c]
+            cand[e, m, c] = goal[c]
+        _recall_levels(Ws, bs, e, n_experts, m_e, depth, 1, top, cand[e], x, bufs)
+        coarse[e] = _coarse_length(cand[e], m >> top)
+    order = np.argsort(coarse)
     p = np.empty(dim)
     q = np.empty(dim)
-    pts64 = np.empty((cand.shape[1], dim))
-    chosen = order[0]
-    verified = False
+    pts64 = np.empty((m + 1, dim))
+    best = order[0]
+    best_len = np.inf
     for r in range(n_experts):
         e = order[r]
-        for v in range(cand.shape[1]):
+        _recall_levels(Ws, bs, e, n_experts, m_e, depth, top + 1, depth, cand[e], x, bufs)
+        for v in range(m + 1):
             for c in range(dim):
                 pts64[v, c] = cand[e, v, c]
         if _path_free(pts64, low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
-            chosen = e
-            verified = True
-            break
-    out[:, :] = cand[chosen]
-    return chosen, verified
+            out[:, :] = cand[e]
+            return e, True
+        length = _length(cand[e])
+        if length < best_len:
+            best, best_len = e, length
+    out[:, :] = cand[best]
+    return best, False
 
 
 @njit(cache=True, parallel=True)
-def _plan_many(Ws, bs, n_experts, depth, starts, goals, low, high, box_lo, box_hi, sph_c, sph_r2,
-               out, chosen, verified):
+def _plan_many(Ws, bs, n_experts, m_e, depth, starts, goals, low, high, box_lo, box_hi, sph_c,
+               sph_r2, out, chosen, verified):
     n = starts.shape[0]
     m = out.shape[1]
     dim = starts.shape[1]
     for i in prange(n):
         cand = np.empty((n_experts, m, dim), dtype=np.float32)
-        e, ok = _plan_one(Ws, bs, n_experts, depth, starts[i], goals[i], low, high, box_lo, box_hi,
-                          sph_c, sph_r2, cand, out[i])
+        e, ok = _plan_one(Ws, bs, n_experts, m_e, depth, starts[i], goals[i], low, high, box_lo,
+                          box_hi, sph_c, sph_r2, cand, out[i])
         chosen[i] = e
         verified[i] = ok
 
@@ -245,19 +272,29 @@ class Obstacles:
 
 @njit(cache=True, parallel=True)
 def knn(feats, k):
-    """Indices (n, k) of each row's k nearest other rows (squared Euclidean), brute force."""
+    """Indices (n, k) of each row's k nearest other rows (squared Euclidean, ties by index),
+    brute force with a sorted insertion list: O(n^2 k), no n-sized sort per row."""
     n = feats.shape[0]
     k = min(k, n - 1)
     out = np.empty((n, k), dtype=np.int64)
     for i in prange(n):
-        d = np.empty(n)
+        best_d = np.full(k, np.inf)
+        best_j = np.full(k, -1, dtype=np.int64)
         for j in range(n):
+            if j == i:
+                continue
             s = 0.0
             for c in range(feats.shape[1]):
                 s += (feats[i, c] - feats[j, c]) ** 2
-            d[j] = s
-        d[i] = np.inf
-        out[i] = np.argsort(d)[:k]
+            if s < best_d[k - 1]:
+                r = k - 1
+                while r > 0 and best_d[r - 1] > s:
+                    best_d[r] = best_d[r - 1]
+                    best_j[r] = best_j[r - 1]
+                    r -= 1
+                best_d[r] = s
+                best_j[r] = j
+        out[i] = best_j
     return out
 
 

@@ -91,12 +91,13 @@ def _rooms(dim, rng):
 
 
 def _walls(dim, rng):
-    n_walls = int(rng.integers(2, 4))
+    n_walls = int(rng.integers(2, 4)) if dim <= 3 else 2
     xs = np.linspace(-1, 1, n_walls + 2)[1:-1] + rng.uniform(-0.06, 0.06, n_walls)
     obstacles = []
     for x in xs:
         t = rng.uniform(0.03, 0.06)
-        w = rng.uniform(0.4, 0.6, dim - 1)
+        # a window of a fixed share of the wall: wider per axis as the dimension grows
+        w = rng.uniform(0.4, 0.6, dim - 1) * (1.0 if dim <= 3 else 1.4)
         c = rng.uniform(-1 + w / 2, 1 - w / 2)
         obstacles += _wall(dim, x - t, x + t, list(c - w / 2), list(c + w / 2))
     return obstacles, 0.05

@@ -32,6 +32,7 @@ class TrainConfig:
     lr_decay: bool = True
     seed: int = 1
     experts: int = 1          # K hierarchies trained winner-takes-all (1: plain regression)
+    expert_nodes: int = 0     # nodes 1..E (heap order) have K copies; deeper ones one, shared
     relax: float = 0.05       # share of each pair's weight spread over the losing experts
 
 
@@ -144,20 +145,37 @@ def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=
         torch.set_num_threads(prev_threads)
 
 
-def _pair_errors(model, x, y, k_exp):
-    """Teacher-forced squared error per (expert, pair): (K, N), summed over the expert's networks."""
-    err = ((model.forward(x) - y) ** 2).mean(dim=2)  # (K*M, N)
-    return err.view(k_exp, -1, err.shape[1]).sum(dim=1)
+def network_layout(m: int, k_exp: int, m_e: int):
+    """(node of each network, expert of each network or -1 if shared), 0-based nodes.
 
-
-def _weights(assign, k_exp, m, relax):
-    """(K*M, N) loss weights: the assigned expert 1 - relax, the others share relax."""
-    n = assign.shape[0]
+    Nodes 0 .. m_e - 1 (the top levels, where routes part) have one copy per expert,
+    network j * m_e + node; deeper nodes are shared by all experts, network
+    k_exp * m_e + node - m_e: given its two endpoints a deep interval is short
+    and seldom ambiguous, and sharing keeps training and recall cheap.
+    """
     if k_exp == 1:
-        return torch.ones(m, n)
-    w = torch.full((k_exp, n), relax / (k_exp - 1))
-    w[assign, torch.arange(n)] = 1.0 - relax
-    return w.repeat_interleave(m, dim=0)
+        return np.arange(m), np.zeros(m, dtype=np.int64)
+    node = np.r_[np.tile(np.arange(m_e), k_exp), np.arange(m_e, m)]
+    expert = np.r_[np.repeat(np.arange(k_exp), m_e), np.full(m - m_e, -1)]
+    return node, expert
+
+
+def _pair_errors(model, x, y, expert, k_exp):
+    """Teacher-forced squared error per (expert, pair): (K, N), summed over the expert's own
+    networks."""
+    err = ((model.forward(x) - y) ** 2).mean(dim=2)  # (nets, N)
+    return torch.stack([err[expert == j].sum(dim=0) for j in range(k_exp)])
+
+
+def _weights(assign, expert, k_exp, relax):
+    """(nets, N) loss weights: a pair's expert 1 - relax, the others share relax; shared 1."""
+    n = assign.shape[0]
+    w = torch.ones(len(expert), n)
+    if k_exp > 1:
+        mine = torch.as_tensor(expert)[:, None] == assign[None, :]
+        own = torch.as_tensor(expert)[:, None] >= 0
+        w = torch.where(own, torch.where(mine, 1.0 - relax, relax / (k_exp - 1)), w)
+    return w
 
 
 def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None):
@@ -168,17 +186,20 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None):
     k_exp = cfg.experts
     m, n, n_in = x_train.shape
     n_out = y_train.shape[2]
-    k = k_exp * m
+    m_e = min(m, cfg.expert_nodes or m)
+    node, expert = network_layout(m, k_exp, m_e)
+    k = len(node)
+    expert_t = torch.as_tensor(expert)
     gen = torch.Generator().manual_seed(cfg.seed)
     model = BatchedMLP(k, n_in, n_out, cfg.hidden_layers, cfg.hidden_units, generator=gen)
-    xt = torch.as_tensor(x_train, dtype=torch.float32).repeat(k_exp, 1, 1)
-    yt = torch.as_tensor(y_train, dtype=torch.float32).repeat(k_exp, 1, 1)
+    xt = torch.as_tensor(x_train[node], dtype=torch.float32)
+    yt = torch.as_tensor(y_train[node], dtype=torch.float32)
     has_val = x_val is not None and x_val.shape[1] > 0
-    xv = torch.as_tensor(x_val, dtype=torch.float32).repeat(k_exp, 1, 1) if has_val else None
-    yv = torch.as_tensor(y_val, dtype=torch.float32).repeat(k_exp, 1, 1) if has_val else None
+    xv = torch.as_tensor(x_val[node], dtype=torch.float32) if has_val else None
+    yv = torch.as_tensor(y_val[node], dtype=torch.float32) if has_val else None
     assign = (torch.as_tensor(assign_init, dtype=torch.int64) if assign_init is not None
               else torch.zeros(n, dtype=torch.int64))
-    w = _weights(assign, k_exp, m, cfg.relax)
+    w = _weights(assign, expert, k_exp, cfg.relax)
     opt = Adam(model.flat, model.grad, cfg.lr)
     steps_per_epoch = max(1, math.ceil(n / cfg.batch_size))
     total_steps = steps_per_epoch * cfg.max_epochs
@@ -204,17 +225,20 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None):
             lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total_steps)) if cfg.lr_decay else None
             opt.step(lr)
             step += 1
-        if k_exp > 1:  # winner takes all, decided on the whole path
-            assign = _pair_errors(model, xt, yt, k_exp).argmin(dim=0)
-            w = _weights(assign, k_exp, m, cfg.relax)
+        if k_exp > 1:  # winner takes all, decided on the expert's whole part of the path
+            assign = _pair_errors(model, xt, yt, expert_t, k_exp).argmin(dim=0)
+            w = _weights(assign, expert, k_exp, cfg.relax)
         curves["epoch"].append(epoch + 1)
         curves["train"].append((train_sum / w.sum(dim=1)).tolist())
         if has_val:
             sq = ((model.forward(xv) - yv) ** 2).mean(dim=2)  # (K*M, Nv)
-            if k_exp > 1:  # each network is judged on the validation pairs its expert wins
-                wv = (sq.view(k_exp, m, -1).sum(dim=1).argmin(dim=0)[None, :]
-                      == torch.arange(k_exp)[:, None]).float().repeat_interleave(m, dim=0)
-                val = (sq * wv).sum(dim=1) / wv.sum(dim=1).clamp(min=1.0)
+            if k_exp > 1:  # each expert network is judged on the validation pairs its expert wins
+                won = torch.stack([sq[expert_t == j].sum(dim=0) for j in range(k_exp)]).argmin(dim=0)
+                wv = _weights(won, expert, k_exp, 0.0)
+                n_won = wv.sum(dim=1)
+                # an expert that wins no validation pair is judged on all of them
+                val = torch.where(n_won > 0, (sq * wv).sum(dim=1) / n_won.clamp(min=1.0),
+                                  sq.mean(dim=1))
             else:
                 val = sq.mean(dim=1)
             curves["val"].append(val.tolist())
@@ -239,7 +263,7 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None):
     share = torch.bincount(assign, minlength=k_exp).tolist()
     info = {"epochs_run": len(curves["epoch"]), "best_epoch": max(best_epochs),
             "best_epochs": best_epochs, "steps": step, "train_seconds": seconds,
-            "experts": k_exp, "expert_pairs": share}
+            "experts": k_exp, "expert_nodes": int(m_e), "expert_pairs": share}
     return model, curves, info
 
 

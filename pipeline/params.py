@@ -65,7 +65,16 @@ class SmoothParams:
 
 @dataclass(frozen=True)
 class MidpointParams:
-    depth: int = spec(3, kind=int, lo=1, hi=8, doc="hierarchy depth d: 2^d - 1 networks")
+    depth: int | str = spec("auto", kind="depth", lo=1, hi=8,
+                            doc="hierarchy depth d (2^d - 1 networks), or auto: chosen from the data")
+    max_depth: int = spec(6, kind=int, lo=1, hi=8, doc="the deepest hierarchy depth auto may choose")
+    oracle_target: float = spec(0.995, kind=float, lo=0.0, hi=1.0,
+                                doc="auto: share of paths whose 2^d + 1 points must stay clear")
+    clearance: float = spec(0.5, kind=float, lo=0.0, hi=1.0,
+                            doc="auto: the clearance they must keep, as a share of the inflation")
+    consensus_rounds: int = spec(10, kind=int, lo=0, hi=100,
+                                 doc="rounds of route sharing between neighbouring pairs; 0: off")
+    neighbours: int = spec(12, kind=int, lo=1, hi=256, doc="pairs whose routes each pair tries")
 
 
 @dataclass(frozen=True)
@@ -78,6 +87,12 @@ class TrainParams:
     lr: float = spec(0.003, kind=float, lo=1e-7, hi=1.0)
     max_epochs: int = spec(300, kind=int, lo=1)
     patience: int = spec(0, kind=int, lo=0, doc="stop after N epochs without validation gain; 0: never")
+    experts: int = spec(1, kind=int, lo=1, hi=16,
+                        doc="K hierarchies trained winner-takes-all; recall returns the shortest "
+                            "collision-free of their K paths")
+    expert_levels: int = spec(2, kind=int, lo=1, hi=8,
+                              doc="levels with a copy per expert (where routes part); deeper "
+                                  "levels are shared")
     lr_decay: bool = spec(True, kind=bool, doc="cosine decay of the learning rate to max_epochs")
 
 
@@ -88,6 +103,8 @@ class EvaluateParams:
     time_limit: float = spec(10.0, kind=float, lo=0.01)
     recall_repeats: int = spec(200, kind=int, lo=1, doc="timing repeats of the batched recall")
     plot_paths: int = spec(20, kind=int, lo=0, doc="test paths drawn in the path plot")
+    extra_queries: int = spec(0, kind=int, lo=0, hi=1_000_000,
+                              doc="fresh query pairs drawn from the regions, beside the test pairs")
 
 
 @dataclass(frozen=True)
@@ -137,6 +154,12 @@ def to_plain(obj) -> Any:
 
 def _check_value(where: str, value, meta) -> Any:
     kind = meta["kind"]
+    if kind == "depth":  # an integer, or the word auto
+        if value == "auto":
+            return value
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParamsError(f"{where}: expected an integer or 'auto', got {value!r}")
+        kind = int
     if kind is bool:
         if not isinstance(value, bool):
             raise ParamsError(f"{where}: expected true or false, got {value!r}")

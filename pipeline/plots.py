@@ -36,7 +36,16 @@ def learning_curves(target: Path, curves: dict, k: int) -> None:
     epochs = np.asarray(curves["epoch"])
     train = np.asarray(curves["train"])
     val = np.asarray(curves["val"]) if curves["val"] else None
-    colors = plt.cm.viridis(np.linspace(0, 0.9, k))
+    if k > 7:  # too many networks for a line each: the median and the range over them
+        for data, ls, name in ((train, "-", "train"), (val, "--", "validation")):
+            if data is None:
+                continue
+            ax.plot(epochs, np.median(data, axis=1), color="tab:blue", ls=ls, lw=1.4,
+                    label=f"{name}, median of {k} networks")
+            ax.fill_between(epochs, data.min(axis=1), data.max(axis=1), color="tab:blue",
+                            alpha=0.12 if ls == "-" else 0.06)
+        k = 0
+    colors = plt.cm.viridis(np.linspace(0, 0.9, max(k, 1)))
     for net in range(k):
         ax.plot(epochs, train[:, net], color=colors[net], lw=1.2, label=f"N{net + 1} train")
         if val is not None:
@@ -142,10 +151,11 @@ def paths_plot(target: Path, env, recalled: np.ndarray, rrt: list, collided: np.
 def midpoints_plot(target: Path, env, true_pts: np.ndarray, recalled_pts: np.ndarray) -> None:
     """One panel per network: true targets (black) against recalled points (blue), Fig. 5b-7b.
 
-    ``true_pts`` and ``recalled_pts`` have shape (K, n, dim); 3D shows x-y.
+    ``true_pts`` and ``recalled_pts`` have shape (K, n, dim); 3D shows x-y.  Only the first
+    three levels (N1..N7) get a panel: deeper ones are too many to read.
     """
     plt = _plt()
-    k = len(true_pts)
+    k = min(len(true_pts), 7)
     cols = min(k, 4)
     rows = int(np.ceil(k / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 3.4 * rows), squeeze=False)
@@ -169,6 +179,6 @@ def midpoints_plot(target: Path, env, true_pts: np.ndarray, recalled_pts: np.nda
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=len(labels), frameon=False,
                bbox_to_anchor=(0.5, -0.02))
-    fig.suptitle("Recalled midpoints against true ones (test pairs, teacher-forced inputs"
-                 + (", x-y view" if env.dimension == 3 else "") + ")", fontsize=10)
+    fig.suptitle("Points of the recalled paths against the dataset's own (test pairs"
+                 + (", x-y view" if env.dimension >= 3 else "") + ")", fontsize=10)
     _save(fig, target)

@@ -57,16 +57,19 @@ class Model:
     card: dict
     env_json: str | None = None
     experts: int = 1
-    out_scale: np.ndarray | None = None  # (K*M,) per network: its offset's scale (normalised)
+    expert_nodes: int = 0  # E: top nodes with a copy per expert (0: all, with one expert)
+    out_scale: np.ndarray | None = None  # per network: its offset's scale (normalised)
 
     def __post_init__(self):
         self.center = ((self.low + self.high) / 2).astype(np.float32)
         self.half = ((self.high - self.low) / 2).astype(np.float32)
         self.m = 2**self.depth - 1
+        self.m_e = self.m if self.experts == 1 else min(self.m, self.expert_nodes or self.m)
         n_nets = self.layers[0][0].shape[0]
-        if n_nets != self.experts * self.m:
+        need = self.experts * self.m_e + self.m - self.m_e
+        if n_nets != need:
             raise ArtifactError(f"the weights hold {n_nets} networks, but {self.experts} experts of "
-                                f"depth {self.depth} need {self.experts * self.m}; retrain")
+                                f"depth {self.depth} need {need}; retrain")
         folded = self._fold_norm()
         self._ws = tuple(np.ascontiguousarray(w) for w, _ in folded)
         self._bs = tuple(np.ascontiguousarray(b) for _, b in folded)
@@ -104,8 +107,10 @@ class Model:
     def _expert_plan(self):
         """Per level: the networks of every expert (0-based), their input and target indices."""
         out = []
+        k, e = self.experts, self.m_e
         for nets, ia, ib, it in self._plan:
-            idx = np.concatenate([j * self.m + nets - 1 for j in range(self.experts)])
+            idx = np.concatenate([np.where(nets <= e, j * e + nets - 1, k * e + nets - 1 - e)
+                                  for j in range(k)])
             out.append((idx, ia, ib, it))
         return out
 
@@ -206,8 +211,8 @@ class Model:
         chosen = np.empty(n, dtype=np.int64)
         verified = np.empty(n, dtype=np.bool_)
         if n:
-            _plan_many(self._ws, self._bs, self.experts, self.depth, s, g, *self.obstacles.args(),
-                       out, chosen, verified)
+            _plan_many(self._ws, self._bs, self.experts, self.m_e, self.depth, s, g,
+                       *self.obstacles.args(), out, chosen, verified)
         return out, verified, chosen
 
     def _buffers(self):
@@ -229,7 +234,7 @@ class Model:
         cand, out, s, g = self._buffers()
         s[:] = start
         g[:] = goal
-        _, ok = _plan_one(self._ws, self._bs, self.experts, self.depth, s, g,
+        _, ok = _plan_one(self._ws, self._bs, self.experts, self.m_e, self.depth, s, g,
                           *self.obstacles.args(), cand, out)
         return out.copy(), bool(ok)
 
@@ -245,8 +250,9 @@ class Model:
         return self.plan_one(start, goal)[0]
 
     # -- checked entry point for users -----------------------------------
-    def recall_checked(self, start, goal) -> np.ndarray:
-        """Recall one path after checking the endpoints against bounds and obstacles."""
+    def recall_checked(self, start, goal):
+        """(path, verified) for one query, after checking the endpoints against bounds and
+        obstacles (:meth:`plan_one`)."""
         s = np.asarray(start, dtype=float)
         g = np.asarray(goal, dtype=float)
         for name, p in (("start", s), ("goal", g)):
@@ -257,15 +263,13 @@ class Model:
             if np.any(p < self.low) or np.any(p > self.high):
                 raise InputError(f"--{name} {p.tolist()} lies outside the bounds "
                                  f"{self.low.tolist()} .. {self.high.tolist()}")
-        if self.env_json:
-            from .env import env_from_json
-
-            env = env_from_json(self.env_json)
+        if self.env is not None:
             for name, p in (("start", s), ("goal", g)):
-                if not env.free(p[None], inflated=False)[0]:
+                if not self.env.free(p[None], inflated=False)[0]:
                     raise InputError(f"--{name} {p.tolist()} lies inside an obstacle of "
-                                     f"environment '{env.name}'")
-        return self.recall_one(s, g).astype(float)
+                                     f"environment '{self.env.name}'")
+        path, ok = self.plan_one(s, g)
+        return path.astype(float), ok
 
 
 def _bounds_only(model):
@@ -318,4 +322,5 @@ def load_model(model_dir: Path) -> Model:
                  high=np.asarray(norm["high"], float), layers=layers, card=card,
                  env_json=json.dumps(card["environment"]) if card.get("environment") else None,
                  experts=int(card.get("experts", 1)),
+                 expert_nodes=int(card.get("expert_nodes", 0)),
                  out_scale=state.get("out_scale"))

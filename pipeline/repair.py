@@ -27,11 +27,12 @@ def repair_chunk(job: dict) -> list:
     Vertices inside a real obstacle are dropped; each remaining segment that
     collides is replaced by an OMPL plan between its endpoints.  If a segment
     cannot be planned, the whole path falls back to the RRT path of the pair
-    (``fallback``), which is collision-free by construction.
+    (``fallback``), which is collision-free by construction.  Each item is timed.
     """
     planner = planner_from_job(job, inflation=0.0)
     out = []
     for pair_id, path, fallback in job["items"]:
+        t0 = time.perf_counter()
         pts = [list(p) for p in path]
         keep = [pts[0]] + [p for p in pts[1:-1] if planner.state_valid(p)] + [pts[-1]]
         repaired = [tuple(keep[0])]
@@ -53,5 +54,5 @@ def repair_chunk(job: dict) -> list:
                 repaired, method = [tuple(p) for p in fallback], "fallback"
             else:
                 repaired, method = [], "failed"
-        out.append((pair_id, repaired, method))
+        out.append((pair_id, repaired, method, time.perf_counter() - t0))
     return out

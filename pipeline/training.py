@@ -108,11 +108,16 @@ def normalise_inputs(x: np.ndarray, env: Environment) -> np.ndarray:
     return np.concatenate([normalise(x[..., :dim], env), normalise(x[..., dim:], env)], axis=-1)
 
 
-def save_model(model_dir: Path, model, curves, info, env, depth, params: Params, dataset_md5: str,
-               split: dict) -> None:
+def save_model(model_dir: Path, model, curves, info, env, depth, params: Params, scale,
+               dataset_md5: str, split: dict) -> None:
     from safetensors.numpy import save as st_save
 
     weights = {k: v.numpy() for k, v in model.state_dict().items()}
+    # each network's offset scale, by the network layout of the experts
+    from .nets import network_layout
+
+    node, _ = network_layout(len(scale), info["experts"], info["expert_nodes"])
+    weights["out_scale"] = np.asarray(scale, dtype=np.float32)[node]
     blob = st_save(weights)
     art.write_bytes(model_dir / "weights.safetensors", blob)
     k = model.k
@@ -137,6 +142,9 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
         "depth": depth,
         "dimension": env.dimension,
         "networks": k,
+        "experts": info["experts"],
+        "expert_nodes": info["expert_nodes"],
+        "target": "offset from the middle of the two inputs, times out_scale (normalised)",
         "architecture": {"inputs": 2 * env.dimension, "outputs": env.dimension,
                          "hidden_layers": params.train.hidden_layers,
                          "hidden_units": params.train.hidden_units, "activation": "relu",

@@ -28,6 +28,7 @@ smooth:
 
 midpoints:
   depth: 2             # N1, N2, N3: 5-point paths
+  consensus_rounds: 0  # each pair keeps its own RRT path
 
 train:
   n_test: 100
@@ -39,6 +40,7 @@ train:
   max_epochs: 300
   patience: 0
   lr_decay: false
+  experts: 1           # one hierarchy, plain regression
 
 evaluate:
   planner: RRT

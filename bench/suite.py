@@ -1,0 +1,116 @@
+"""Quality on layouts nobody drew: the whole pipeline on a generated suite.
+
+    python bench/suite.py [--only NAME ...] [--extra 400] [--out reports/suite.md]
+
+For each layout of ``pipeline.layouts.SUITE`` (seeded: rooms, walls, forests,
+pillars, symmetric blocks in 2D, 3D and 4D) and the three shipped ones, a fresh
+workspace gets the project's code, dvc.yaml and the default params.yaml, with
+``env:`` pointed at the layout and ``evaluate.extra_queries`` fresh queries
+(default 400, so 500 queries with the 100 test pairs), and runs `pipeline run
+all` as a user would.  One row per layout: dimension, the depth chosen, the
+ceiling (oracle), raw and repaired collision-free rates, median length ratio,
+the median time to a verified path against RRT + smoothing on the same queries,
+the training time.  The last line is the rows as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pipeline.layouts import SUITE, write_layout  # noqa: E402
+
+SHIPPED = ("paper2d", "paper3d", "ambiguous2d")
+
+
+def run_case(name: str, env_file: Path, base: Path, extra: int) -> dict:
+    ws = base / name
+    ws.mkdir()
+    for d in ("pipeline", "stages"):
+        shutil.copytree(ROOT / d, ws / d, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "dvc.yaml", ws)
+    (ws / "data" / "envs").mkdir(parents=True)
+    shutil.copy(env_file, ws / "data" / "envs" / f"{name}.yaml")
+    text = (ROOT / "params.yaml").read_text()
+    text = re.sub(r"^env:.*$", f"env: data/envs/{name}.yaml", text, count=1, flags=re.MULTILINE)
+    text = re.sub(r"^(  extra_queries:) *\d+", rf"\g<1> {extra}", text, count=1, flags=re.MULTILINE)
+    (ws / "params.yaml").write_text(text)
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", "all"], cwd=ws,
+                          capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        return {"layout": name, "error": proc.stderr.strip().splitlines()[-1:]}
+    m = json.loads((ws / "metrics" / "evaluate.json").read_text())
+    import yaml
+
+    dim = yaml.safe_load(env_file.read_text())["dimension"]
+    return {"layout": name, "dim": dim, "depth": m["depth"], "queries": m["n_queries"],
+            "oracle": m["oracle_collision_free_rate"], "raw": m["collision_free_rate"],
+            "repaired": m["collision_free_rate_repaired"], "length_ratio": m["path_length_ratio_median"],
+            "verified_us": m["verified_us_per_path"], "verified_p95_us": m["verified_us_p95"],
+            "rrt_us": m["rrt_ms_per_path_median"] * 1e3, "speedup": m["speedup_verified_vs_rrt"],
+            "batch_paths_per_s": m["recall_batch_paths_per_s"], "train_s": m["train_seconds"],
+            "failures": m["failure_reasons"], "pipeline_s": wall}
+
+
+def _pct(v):
+    return "-" if v is None else f"{v * 100:.1f}%"
+
+
+def table(rows) -> str:
+    head = ("| layout | dim | depth | queries | oracle | raw | repaired | length ratio | verified us "
+            "(p95) | RRT us | speed-up | batch paths/s | train s | failures |")
+    out = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        if "error" in r:
+            out.append(f"| {r['layout']} | failed: {r['error']} |")
+            continue
+        why = ", ".join(f"{v} {k}" for k, v in r["failures"].items() if v) or "-"
+        out.append(f"| {r['layout']} | {r['dim']} | {r['depth']} | {r['queries']} | {_pct(r['oracle'])} | "
+                   f"{_pct(r['raw'])} | {_pct(r['repaired'])} | {r['length_ratio']:.3f} | "
+                   f"{r['verified_us']:.1f} ({r['verified_p95_us']:.0f}) | {r['rrt_us']:.0f} | "
+                   f"x{r['speedup']:.0f} | {r['batch_paths_per_s']:,.0f} | {r['train_s']:.1f} | {why} |")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--only", nargs="*", help="only these layouts (names as in the table)")
+    ap.add_argument("--extra", type=int, default=400, help="fresh queries beside the 100 test pairs")
+    ap.add_argument("--out", default="reports/suite.md")
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="lmln-suite-") as tmp:
+        base = Path(tmp)
+        cases = []
+        for family, dim, seed in SUITE:
+            name = f"{family}{dim}d-s{seed}"
+            cases.append((name, write_layout(family, dim, seed, base / "envs" / f"{name}.yaml")))
+        cases += [(n, ROOT / "data" / "envs" / f"{n}.yaml") for n in SHIPPED]
+        for name, env_file in cases:
+            if args.only and name not in args.only:
+                continue
+            t0 = time.perf_counter()
+            rows.append(run_case(name, env_file, base, args.extra))
+            print(f"{name}: done in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    text = table(rows)
+    print(text)
+    out = ROOT / args.out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text + "\n")
+    print(json.dumps(rows))
+
+
+if __name__ == "__main__":
+    main()
