@@ -32,7 +32,8 @@ def test_planted_colliding_path_is_detected_and_repaired():
            "planner": {"planner": "RRT", "max_checks": 20000, "time_limit": 10.0},
            "steps": ["reduce_vertices", "partial_shortcut"],
            "items": [(0, planted.tolist(), []), (1, clean.tolist(), [])], "chunk": "t"}
-    (pid0, fixed, how0), (pid1, same, how1) = run_in_subprocess(job)
+    (pid0, fixed, how0, s0), (pid1, same, how1, s1) = run_in_subprocess(job)
+    assert s0 > 0 and s1 > 0  # every item is timed
     fixed = np.asarray(fixed)
     assert how0 == "segments" and path_ok(fixed, env)
     assert np.allclose(fixed[0], planted[0]) and np.allclose(fixed[-1], planted[-1])
@@ -46,7 +47,7 @@ def test_repair_falls_back_to_the_rrt_path_when_a_segment_cannot_be_planned():
     job = {"op": repair_chunk, "env": env.canonical_json(), "seed": 5,
            "planner": {"planner": "RRT", "max_checks": 10, "time_limit": 10.0},  # hopeless budget
            "steps": [], "items": [(0, planted.tolist(), fallback)], "chunk": "t"}
-    [(_, path, how)] = run_in_subprocess(job)
+    [(_, path, how, _s)] = run_in_subprocess(job)
     assert how == "fallback" and np.allclose(path, fallback)
 
 
@@ -98,23 +99,35 @@ def test_run_all_end_to_end(request, fixture):
     assert metrics["collision_free_rate_repaired"] == 1.0  # RRT solved every test pair here
     assert metrics["rrt_solved_rate"] == 1.0
     assert metrics["recall_us_per_path"] > 0 and metrics["speedup_vs_rrt"] > 1
+    assert metrics["n_queries"] == 8 and metrics["depth"] == 2
+    assert 0 <= metrics["oracle_collision_free_rate"] <= 1
+    assert metrics["verified_us_per_path"] <= metrics["verified_us_p95"]
+    assert metrics["speedup_verified_vs_rrt"] > 0
+    # every query the network could not answer has a reason, and only those
+    unanswered = round((1 - metrics["collision_free_rate"]) * metrics["n_queries"])
+    assert sum(metrics["failure_reasons"].values()) == unanswered
     for png in ("paths.png", "midpoints.png", "learning_curves.png"):
         data = ws.file(f"{paths.PLOTS}/{png}").read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     card = json.loads(ws.file(paths.MODEL_CARD).read_text())
-    assert card["networks"] == 3 and card["split"]["n_test"] == 8
+    # depth 2 lies within the experts' own levels: every expert has all 3 networks
+    assert card["networks"] == 3 * card["experts"] and card["split"]["n_test"] == 8
     curves = pl.read_parquet(ws.file(paths.LEARNING_CURVES))
-    assert curves.height == 15 * 3
+    assert curves.height == 15 * card["networks"]
     table = pl.read_parquet(ws.file(paths.EVAL_TABLE))
     assert table.height == 8
+    assert set(table["failure"].to_list()) <= {"", "corner_cut", "route", "imprecise", "no_reference"}
+    assert (table["failure"] == "").to_list() == (~table["collided"]).to_list()
     for _schema, _ch, msg in _read_mcap(ws.file(paths.EVAL_MCAP)):
         jsonschema.validate(json.loads(msg.data), json.loads(_schema.data))
     # the recall command on the trained model
     env = json.loads(ws.file(paths.MODEL_CARD).read_text())["environment"]
     s = ",".join(str(v) for v in env["start_region"]["low"])
     g = ",".join(str(v) for v in env["goal_region"]["high"])
-    out = ws.cli("recall", "--start", s, "--goal", g, "--json", check=True).stdout
-    path = json.loads(out)["path"]
+    proc = ws.cli("recall", "--start", s, "--goal", g, "--json")
+    answer = json.loads(proc.stdout)
+    assert proc.returncode == (0 if answer["verified"] else 1)  # scripts can gate on it
+    path = answer["path"]
     assert len(path) == 5 and len(path[0]) == len(env["start_region"]["low"])
 
 
