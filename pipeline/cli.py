@@ -207,5 +207,28 @@ def preset(name):
     click.echo(apply_preset(name, Path(".")))
 
 
+@main.command()
+@click.argument("family", required=False)
+@click.option("--dim", type=int, default=2, show_default=True, help="Dimension (>= 2).")
+@click.option("--seed", type=int, default=1, show_default=True, help="Layout seed.")
+@click.option("-o", "--out", "out", type=click.Path(dir_okay=False),
+              help="Environment file to write (default: data/envs/FAMILY{dim}d-s{seed}.yaml).")
+@click.option("--suite", "suite_dir", type=click.Path(file_okay=False),
+              help="Write the whole generated suite of bench/suite.py into this folder instead.")
+def layout(family, dim, seed, out, suite_dir):
+    """Write a generated obstacle layout as an environment file (FAMILY: rooms, walls,
+    forest, pillars, block), or with --suite DIR the whole benchmark suite."""
+    from . import layouts
+
+    if suite_dir:
+        for p in layouts.write_suite(Path(suite_dir)):
+            click.echo(p)
+        return
+    if not family:
+        raise InputError(f"name a layout family ({', '.join(layouts.FAMILIES)}) or pass --suite DIR")
+    target = Path(out) if out else Path("data/envs") / f"{family}{dim}d-s{seed}.yaml"
+    click.echo(layouts.write_layout(family, dim, seed, target))
+
+
 if __name__ == "__main__":
     main()

@@ -45,14 +45,17 @@ def time_recall(model, starts, goals, repeats: int) -> dict:
             model.plan_one(starts[i], goals[i])
             best[i] = min(best[i], time.perf_counter() - t0)
     reps = max(1, repeats // 20)
-    big_s = np.repeat(starts, max(1, 100_000 // max(n, 1)), axis=0)
-    big_g = np.repeat(goals, max(1, 100_000 // max(n, 1)), axis=0)
+    big_s = np.repeat(starts, max(1, 20_000 // max(n, 1)), axis=0)
+    big_g = np.repeat(goals, max(1, 20_000 // max(n, 1)), axis=0)
     model.plan(big_s[:1000], big_g[:1000])  # warm-up
     rate = 0.0
+    t_end = time.perf_counter() + 2.0  # the best of up to ``reps`` batches within about 2 s
     for _ in range(reps):
         t0 = time.perf_counter()
         model.plan(big_s, big_g)
         rate = max(rate, len(big_s) / (time.perf_counter() - t0))
+        if time.perf_counter() > t_end:
+            break
     return {"per_query_s": best, "single_us_median": float(np.median(best)) * 1e6,
             "batch_paths_per_s": rate, "batch_size": int(len(big_s))}
 

@@ -10,7 +10,7 @@ obstacles, the choice) into one call.  The kernels are cached on disk
 
 Conventions (shared with :mod:`pipeline.recall`):
 
-* ``Ws[l]`` (N, in, out) and ``bs[l]`` (N, out) are layer l of all networks,
+* ``Ws[l]`` (N, out, in) (transposed) and ``bs[l]`` (N, out) are layer l of all networks,
   float32, normalisation already folded in.  Node k (heap order, 1-based) of
   expert j is network ``j * E + k - 1`` for the E top nodes that every expert has
   its own copy of, and the shared ``K * E + k - 1 - E`` below them
@@ -25,28 +25,26 @@ import numpy as np
 from numba import njit, prange
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=True)
 def _net(Ws, bs, net, x, bufs):
-    """Forward network ``net`` on input x (n_in,); returns the output buffer view."""
+    """Forward network ``net`` on input x (n_in,); returns the output buffer view.
+
+    ``Ws[l][net]`` is stored transposed, (out, in): each output is one contiguous
+    dot product, which the compiler vectorises (fastmath lets it reorder the sum)."""
     n_layers = len(Ws)
     cur = x
     for li in range(n_layers):
         W = Ws[li][net]
         b = bs[li][net]
-        n_in = W.shape[0]
-        n_out = W.shape[1]
+        n_out = W.shape[0]
+        n_in = W.shape[1]
         out = bufs[li % 2, :n_out]
+        relu = li < n_layers - 1
         for j in range(n_out):
-            out[j] = b[j]
-        for i in range(n_in):
-            xi = cur[i]
-            if xi != 0.0:
-                for j in range(n_out):
-                    out[j] += xi * W[i, j]
-        if li < n_layers - 1:
-            for j in range(n_out):
-                if out[j] < 0.0:
-                    out[j] = 0.0
+            acc = b[j]
+            for i in range(n_in):
+                acc += W[j, i] * cur[i]
+            out[j] = max(acc, 0.0) if relu else acc
         cur = out
     return cur
 
@@ -167,33 +165,48 @@ def _coarse_length(pts, stride):
 
 
 @njit(cache=True, nogil=True)
-def _plan_one(Ws, bs, n_experts, m_e, depth, start, goal, low, high, box_lo, box_hi, sph_c, sph_r2,
-              cand, out):
+def _plan_one(Ws, bs, Gws, Gbs, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
+              box_hi, sph_c, sph_r2, cand, out):
     """Answer one query into out (m, dim); returns (chosen expert, verified).
 
-    Every expert recalls its own top levels (where routes part); the candidates are
-    then completed with the shared deeper levels in order of their coarse length, and
-    the first that is exactly collision-free against the obstacles is the answer, so
-    the usual query completes one candidate, not K.  If none is, the shortest
-    completed candidate is returned, unverified."""
+    The experts are tried in the order of the gate's scores (the expert it expects
+    to win for these endpoints), or without a gate in the order of their coarse
+    (top-level) lengths; each candidate is completed with the shared deeper levels
+    and checked exactly against the obstacles, and the first collision-free one is
+    the answer, so the usual query completes one candidate, not K.  If none is, the
+    shortest candidate is returned, unverified."""
     dim = start.shape[0]
     m = 1 << depth
     width = 2 * dim
     for W in Ws:
-        width = max(width, W.shape[2])
+        width = max(width, W.shape[1])
+    for W in Gws:
+        width = max(width, W.shape[1])
     bufs = np.empty((2, width), dtype=np.float32)
     x = np.empty(2 * dim, dtype=np.float32)
     top = 0
     while (1 << (top + 1)) - 1 <= m_e and top < depth:
         top += 1
-    coarse = np.empty(n_experts)
     for e in range(n_experts):
         for c in range(dim):
             cand[e, 0, c] = start[c]
             cand[e, m, c] = goal[c]
-        _recall_levels(Ws, bs, e, n_experts, m_e, depth, 1, top, cand[e], x, bufs)
-        coarse[e] = _coarse_length(cand[e], m >> top)
-    order = np.argsort(coarse)
+    if use_gate:
+        for c in range(dim):
+            x[c] = start[c]
+            x[dim + c] = goal[c]
+        scores = _net(Gws, Gbs, 0, x, bufs)
+        neg = np.empty(n_experts)
+        for e in range(n_experts):
+            neg[e] = -scores[e]
+        order = np.argsort(neg)
+        top = 0  # every level is computed when the candidate's turn comes
+    else:
+        coarse = np.empty(n_experts)
+        for e in range(n_experts):
+            _recall_levels(Ws, bs, e, n_experts, m_e, depth, 1, top, cand[e], x, bufs)
+            coarse[e] = _coarse_length(cand[e], m >> top)
+        order = np.argsort(coarse)
     p = np.empty(dim)
     q = np.empty(dim)
     pts64 = np.empty((m + 1, dim))
@@ -216,15 +229,15 @@ def _plan_one(Ws, bs, n_experts, m_e, depth, start, goal, low, high, box_lo, box
 
 
 @njit(cache=True, parallel=True)
-def _plan_many(Ws, bs, n_experts, m_e, depth, starts, goals, low, high, box_lo, box_hi, sph_c,
-               sph_r2, out, chosen, verified):
+def _plan_many(Ws, bs, Gws, Gbs, use_gate, n_experts, m_e, depth, starts, goals, low, high, box_lo,
+               box_hi, sph_c, sph_r2, out, chosen, verified):
     n = starts.shape[0]
     m = out.shape[1]
     dim = starts.shape[1]
     for i in prange(n):
         cand = np.empty((n_experts, m, dim), dtype=np.float32)
-        e, ok = _plan_one(Ws, bs, n_experts, m_e, depth, starts[i], goals[i], low, high, box_lo,
-                          box_hi, sph_c, sph_r2, cand, out[i])
+        e, ok = _plan_one(Ws, bs, Gws, Gbs, use_gate, n_experts, m_e, depth, starts[i], goals[i],
+                          low, high, box_lo, box_hi, sph_c, sph_r2, cand, out[i])
         chosen[i] = e
         verified[i] = ok
 

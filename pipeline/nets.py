@@ -97,6 +97,11 @@ class BatchedMLP:
                 d = torch.bmm(d, self.params[2 * i].transpose(1, 2))
                 d.mul_(acts[i] > 0)
 
+    def forward_np(self, x: np.ndarray) -> np.ndarray:
+        """Forward on a numpy array (K, B, in) -> (K, B, out), no gradients."""
+        with torch.no_grad():
+            return self.forward(torch.as_tensor(x, dtype=torch.float32)).numpy()
+
     def numpy_layers(self):
         return [(self.params[2 * i].numpy().copy(), self.params[2 * i + 1].numpy()[:, 0, :].copy())
                 for i in range(self.n_layers)]
@@ -138,11 +143,13 @@ def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=
     """
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny matrices: one thread is faster, and results never depend on it
+    torch.set_flush_denormal(True)  # Adam's tiny second moments: denormals are slow
     try:
         with torch.no_grad():
             return _train(x_train, y_train, x_val, y_val, cfg, assign_init)
     finally:
         torch.set_num_threads(prev_threads)
+        torch.set_flush_denormal(False)
 
 
 def network_layout(m: int, k_exp: int, m_e: int):
@@ -158,6 +165,17 @@ def network_layout(m: int, k_exp: int, m_e: int):
     node = np.r_[np.tile(np.arange(m_e), k_exp), np.arange(m_e, m)]
     expert = np.r_[np.repeat(np.arange(k_exp), m_e), np.full(m - m_e, -1)]
     return node, expert
+
+
+def assign_pairs(model, x, y, cfg) -> np.ndarray:
+    """Per pair (x (M, N, in), y (M, N, out) per-node tables): the expert whose own networks
+    fit its path best (teacher-forced), as the experts' gate learns to predict it."""
+    m = x.shape[0]
+    node, expert = network_layout(m, cfg.experts, min(m, cfg.expert_nodes or m))
+    with torch.no_grad():
+        xt = torch.as_tensor(x[node], dtype=torch.float32)
+        yt = torch.as_tensor(y[node], dtype=torch.float32)
+        return _pair_errors(model, xt, yt, torch.as_tensor(expert), cfg.experts).argmin(dim=0).numpy()
 
 
 def _pair_errors(model, x, y, expert, k_exp):

@@ -90,7 +90,7 @@ class TrainParams:
     experts: int = spec(1, kind=int, lo=1, hi=16,
                         doc="K hierarchies trained winner-takes-all; recall returns the shortest "
                             "collision-free of their K paths")
-    expert_levels: int = spec(2, kind=int, lo=1, hi=8,
+    expert_levels: int = spec(3, kind=int, lo=1, hi=8,
                               doc="levels with a copy per expert (where routes part); deeper "
                                   "levels are shared")
     lr_decay: bool = spec(True, kind=bool, doc="cosine decay of the learning rate to max_epochs")

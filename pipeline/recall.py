@@ -59,6 +59,7 @@ class Model:
     experts: int = 1
     expert_nodes: int = 0  # E: top nodes with a copy per expert (0: all, with one expert)
     out_scale: np.ndarray | None = None  # per network: its offset's scale (normalised)
+    gate: list | None = None  # [(W (1, in, out), b (1, out))]: scores of the K experts
 
     def __post_init__(self):
         self.center = ((self.low + self.high) / 2).astype(np.float32)
@@ -71,8 +72,13 @@ class Model:
             raise ArtifactError(f"the weights hold {n_nets} networks, but {self.experts} experts of "
                                 f"depth {self.depth} need {need}; retrain")
         folded = self._fold_norm()
-        self._ws = tuple(np.ascontiguousarray(w) for w, _ in folded)
+        self._ws = tuple(np.ascontiguousarray(w.transpose(0, 2, 1)) for w, _ in folded)
         self._bs = tuple(np.ascontiguousarray(b) for _, b in folded)
+        self._use_gate = self.gate is not None and self.experts > 1
+        gate = self._fold_gate() if self._use_gate else [(np.zeros((1, 1, 1), np.float32),
+                                                           np.zeros((1, 1), np.float32))]
+        self._gws = tuple(np.ascontiguousarray(w.transpose(0, 2, 1)) for w, _ in gate)
+        self._gbs = tuple(np.ascontiguousarray(b) for _, b in gate)
         self._plan = level_plan(self.depth)
         self._stacked = [(self._stack_level([(w[nets], b[nets][:, None, :]) for w, b in folded]),
                           ia, ib, it) for nets, ia, ib, it in self._expert_plan()]
@@ -102,6 +108,15 @@ class Model:
         wl, bl = ws[-1]
         hs = self.half.astype(np.float64)[None, :] * scale[:, None]  # (N, dim)
         ws[-1] = (wl * hs[:, None, :], bl * hs)
+        return [(w.astype(np.float32), b.astype(np.float32)) for w, b in ws]
+
+    def _fold_gate(self):
+        """The gate's layers with the input normalisation folded into the first (raw scores out)."""
+        c = np.tile(self.center.astype(np.float64), 2)
+        h = np.tile(self.half.astype(np.float64), 2)
+        ws = [(np.asarray(w, np.float64), np.asarray(b, np.float64)) for w, b in self.gate]
+        w0, b0 = ws[0]
+        ws[0] = (w0 / h[None, :, None], b0 - np.einsum("i,kio->ko", c / h, w0))
         return [(w.astype(np.float32), b.astype(np.float32)) for w, b in ws]
 
     def _expert_plan(self):
@@ -211,8 +226,8 @@ class Model:
         chosen = np.empty(n, dtype=np.int64)
         verified = np.empty(n, dtype=np.bool_)
         if n:
-            _plan_many(self._ws, self._bs, self.experts, self.m_e, self.depth, s, g,
-                       *self.obstacles.args(), out, chosen, verified)
+            _plan_many(self._ws, self._bs, self._gws, self._gbs, self._use_gate, self.experts,
+                       self.m_e, self.depth, s, g, *self.obstacles.args(), out, chosen, verified)
         return out, verified, chosen
 
     def _buffers(self):
@@ -234,8 +249,8 @@ class Model:
         cand, out, s, g = self._buffers()
         s[:] = start
         g[:] = goal
-        _, ok = _plan_one(self._ws, self._bs, self.experts, self.m_e, self.depth, s, g,
-                          *self.obstacles.args(), cand, out)
+        _, ok = _plan_one(self._ws, self._bs, self._gws, self._gbs, self._use_gate, self.experts,
+                          self.m_e, self.depth, s, g, *self.obstacles.args(), cand, out)
         return out.copy(), bool(ok)
 
     def recall(self, starts, goals, chunk: int = 1024, threads: int | None = None) -> np.ndarray:
@@ -323,4 +338,7 @@ def load_model(model_dir: Path) -> Model:
                  env_json=json.dumps(card["environment"]) if card.get("environment") else None,
                  experts=int(card.get("experts", 1)),
                  expert_nodes=int(card.get("expert_nodes", 0)),
-                 out_scale=state.get("out_scale"))
+                 out_scale=state.get("out_scale"),
+                 gate=[(state[f"gate.{i}.weight"], state[f"gate.{i}.bias"])
+                       for i in range(len([k for k in state if k.startswith("gate.") and
+                                           k.endswith(".weight")]))] or None)

@@ -109,7 +109,7 @@ def normalise_inputs(x: np.ndarray, env: Environment) -> np.ndarray:
 
 
 def save_model(model_dir: Path, model, curves, info, env, depth, params: Params, scale,
-               dataset_md5: str, split: dict) -> None:
+               dataset_md5: str, split: dict, gate=None) -> None:
     from safetensors.numpy import save as st_save
 
     weights = {k: v.numpy() for k, v in model.state_dict().items()}
@@ -118,6 +118,9 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
 
     node, _ = network_layout(len(scale), info["experts"], info["expert_nodes"])
     weights["out_scale"] = np.asarray(scale, dtype=np.float32)[node]
+    if gate is not None:  # the experts' gate: start and goal -> a score per expert
+        for i, (w, b) in enumerate(gate.numpy_layers()):
+            weights[f"gate.{i}.weight"], weights[f"gate.{i}.bias"] = w, b
     blob = st_save(weights)
     art.write_bytes(model_dir / "weights.safetensors", blob)
     k = model.k
@@ -144,6 +147,8 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
         "networks": k,
         "experts": info["experts"],
         "expert_nodes": info["expert_nodes"],
+        "gate": ({"hidden_layers": 2, "hidden_units": 32, "accuracy": info.get("gate_accuracy")}
+                 if gate is not None else None),
         "target": "offset from the middle of the two inputs, times out_scale (normalised)",
         "architecture": {"inputs": 2 * env.dimension, "outputs": env.dimension,
                          "hidden_layers": params.train.hidden_layers,

@@ -39,12 +39,12 @@ train:
   hidden_layers: 4     # the paper's Table 2: 4 hidden layers of 30 ReLU units
   hidden_units: 30
   batch_size: 50
-  lr: 0.001
-  max_epochs: 300
+  lr: 0.002
+  max_epochs: 100
   patience: 0
-  lr_decay: false
+  lr_decay: true       # cosine decay to max_epochs
   experts: 4           # K hierarchies trained winner-takes-all; recall keeps the shortest clear path
-  expert_levels: 2     # ... each with its own top 2 levels (where routes part); deeper ones shared
+  expert_levels: 3     # ... each with its own top 3 levels (where routes part); deeper ones shared
 
 evaluate:
   planner: RRT

@@ -10,13 +10,32 @@ from pipeline import paths
 from pipeline.env import load_env
 from pipeline.errors import ParamsError
 from pipeline.hashing import md5_file
-from pipeline.nets import TrainConfig, train_batched
+from pipeline.nets import TrainConfig, assign_pairs, train_batched
 from pipeline.params import Params
 from pipeline.progress import say
 from pipeline.seeds import derive_seed
 from pipeline.stage_main import stage_main
 from pipeline.training import (MidpointData, normalise, normalise_inputs, offset_targets,
                                route_clusters, save_model, split_pairs)
+
+
+def train_gate(model, xn, yo, tr, va, cfg):
+    """A small classifier from (start, goal) to the expert that wins the pair, so that recall
+    tries that expert first: (BatchedMLP of one network, {"train": acc, "val": acc})."""
+    import numpy as np
+
+    k = cfg.experts
+    labels = [assign_pairs(model, xn[:, rows], yo[:, rows], cfg) for rows in (tr, va)]
+    onehot = [np.eye(k, dtype=np.float32)[lab][None] for lab in labels]
+    gcfg = TrainConfig(hidden_layers=2, hidden_units=32, batch_size=cfg.batch_size, lr=cfg.lr,
+                       max_epochs=cfg.max_epochs, patience=cfg.patience, lr_decay=cfg.lr_decay,
+                       seed=cfg.seed + 1)
+    gate, _curves, _info = train_batched(xn[:1, tr], onehot[0], xn[:1, va], onehot[1], gcfg)
+    acc = {}
+    for name, rows, lab in (("train", tr, labels[0]), ("val", va, labels[1])):
+        if len(rows):
+            acc[name] = float((gate.forward_np(xn[:1, rows])[0].argmax(1) == lab).mean())
+    return gate, acc
 
 
 def run_train(params: Params, root: Path = Path(".")) -> dict:
@@ -44,10 +63,13 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                       expert_nodes=2**min(tp.expert_levels, depth) - 1)
     init = route_clusters(xn[:, tr], yo[:, tr], tp.experts, derive_seed(params.seed, "experts"))
     model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg, init)
+    gate = train_gate(model, xn, yo, tr, va, cfg) if tp.experts > 1 else None
+    if gate is not None:
+        info["gate_accuracy"] = gate[1]
     save_model(root / paths.MODEL_DIR, model, curves, info, env, depth, params, scale,
                dataset_md5=md5_file(root / paths.MIDPOINTS),
                split={"n_train": len(train_ids), "n_val": len(val_ids), "n_test": len(test_ids),
-                      "test_pair_ids": test_ids.tolist()})
+                      "test_pair_ids": test_ids.tolist()}, gate=gate[0] if gate else None)
     art.write_json(root / paths.TRAIN_TIMING, {
         "train_seconds": info["train_seconds"], "epochs_run": info["epochs_run"],
         "steps": info["steps"], "networks": data.k, "train_pairs": len(train_ids),
