@@ -2,6 +2,8 @@
 # ${...} is interpolated from params.yaml, so the env dependency follows `env:`.
 # Each stage lists exactly the code it runs: its module in stages/ and the project files that
 # module imports (`python -m pipeline.codedeps` prints them; tests/test_codedeps.py checks).
+# Wall-clock figures (reports/*_timing.json) are written beside the outputs but are no output
+# or dependency of any stage: a rerun with identical results leaves dvc.lock unchanged.
 stages:
   sample:
     desc: "Draw start/goal pairs from the two regions"
@@ -53,8 +55,6 @@ stages:
       - plan
     outs:
       - data/paths_raw.parquet
-      - reports/plan_timing.json:
-          cache: false
   filter:
     desc: "Drop unsolved paths and length outliers"
     cmd: python -m stages.filter
@@ -75,8 +75,7 @@ stages:
       - filter
     outs:
       - data/paths_filtered.parquet
-      - reports/filter.json:
-          cache: false
+      - reports/filter.json      # cached: DVC keeps no run-cache for a stage with an uncached out
   smooth:
     desc: "PathSimplifier steps, then the shortest restart per pair"
     cmd: python -m stages.smooth
@@ -156,8 +155,6 @@ stages:
       - train
     outs:
       - models/lmln
-      - reports/train_timing.json:
-          cache: false
   evaluate:
     desc: "Recall the test pairs, check them exactly, repair, compare with RRT; plots and MCAP"
     cmd: python -m stages.evaluate
@@ -165,7 +162,6 @@ stages:
       - ${env}
       - data/midpoints.parquet
       - models/lmln
-      - reports/train_timing.json
       - pipeline/artifacts.py
       - pipeline/dataset.py
       - pipeline/env.py

@@ -39,7 +39,8 @@ def run_case(env: str, preset: str, base: Path) -> dict:
     proc = subprocess.run(cli + ["run", "all"], cwd=ws, capture_output=True, text=True)
     if proc.returncode != 0:
         raise SystemExit(f"{env}/{preset} failed:\n{proc.stderr[-2000:]}")
-    return json.loads((ws / "metrics" / "evaluate.json").read_text())
+    return {**json.loads((ws / "metrics" / "evaluate.json").read_text()),  # the results
+            **json.loads((ws / "reports" / "evaluate_timing.json").read_text())}  # wall-clock
 
 
 def main() -> None:

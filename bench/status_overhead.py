@@ -3,8 +3,8 @@
     python bench/status_overhead.py [--repeats 7]
 
 Needs an up-to-date workspace (`make run` first).  Copies it to a temporary
-folder, configures DVC there (`dvc init --no-scm`, cache pointed at ours),
-checks both say "up to date", then times the two commands alternately.
+folder, makes it a DVC workspace there (`dvc init --no-scm`: no git in the copy;
+the first `pipeline status` links the cache over), checks both say "up to date", then times the two commands alternately.
 Target: ours at most half of DVC's.
 """
 
@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-COPY = ["pipeline", "stages", "data", "models", "reports", "metrics", "plots", ".pipeline",
+COPY = ["pipeline", "stages", "data", "models", "reports", "metrics", "plots", ".pipeline", ".dvc",
         "dvc.yaml", "dvc.lock", "params.yaml"]
 
 
@@ -49,10 +49,9 @@ def main() -> None:
                 shutil.copytree(src, ws / name, symlinks=True)
             elif src.exists():
                 shutil.copy2(src, ws / name)
-        subprocess.run([str(bindir / "dvc"), "init", "--no-scm", "-q"], cwd=ws, env=env, check=True)
-        subprocess.run([str(bindir / "dvc"), "cache", "dir", ".pipeline/cache"], cwd=ws, env=env,
-                       check=True)
-        _, o = timed(ours_cmd, ws, env)  # the copy has new inodes: the first status rehashes
+        if not (ws / ".dvc").is_dir():
+            subprocess.run([str(bindir / "dvc"), "init", "--no-scm", "-q"], cwd=ws, env=env, check=True)
+        _, o = timed(ours_cmd, ws, env)  # new inodes: the first status rehashes, links the cache
         _, d = timed(dvc_cmd, ws, env)
         assert "up to date" in o and "up to date" in d, (o, d)
         t_ours, t_dvc = [], []

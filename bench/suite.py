@@ -51,7 +51,8 @@ def run_case(name: str, env_file: Path, base: Path, extra: int) -> dict:
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         return {"layout": name, "error": proc.stderr.strip().splitlines()[-1:]}
-    m = json.loads((ws / "metrics" / "evaluate.json").read_text())
+    m = {**json.loads((ws / "metrics" / "evaluate.json").read_text()),  # the results
+         **json.loads((ws / "reports" / "evaluate_timing.json").read_text())}  # wall-clock
     import yaml
 
     dim = yaml.safe_load(env_file.read_text())["dimension"]

@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 
 from .errors import ArtifactError
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = 2  # 2: every lmln.* value is JSON (1 mixed bare strings and JSON)
 PREFIX = "lmln."
 _VERSION_PACKAGES = ("lmln-pipeline", "ompl", "numpy", "pyarrow", "torch")
 
@@ -49,6 +49,20 @@ def package_versions() -> dict:
 # atomic files
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it (os.umask would, for every thread)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_path(target):
     """Yield a temporary path beside ``target``; rename it over ``target`` on success."""
@@ -56,6 +70,7 @@ def atomic_path(target):
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; a file keeps the user's umask
     except OSError as exc:
         raise ArtifactError(f"{target}: cannot write here ({exc.strerror}); check the folder's "
                             f"permissions and free space") from None
@@ -146,27 +161,30 @@ def make_metadata(kind: str, stage: str, params: dict, env, seed: int | None, ex
         "schema_version": SCHEMA_VERSION,
         "kind": kind,
         "stage": stage,
-        "params": json.dumps(params, sort_keys=True),
-        "env": env.canonical_json(),
+        "params": params,
         "env_hash": env.hash,
         "env_name": env.name,
-        "seed": json.dumps(seed),
-        "versions": json.dumps(package_versions(), sort_keys=True),
-        "extra": json.dumps(extra or {}, sort_keys=True),
+        "seed": seed,
+        "versions": package_versions(),
+        "extra": extra or {},
     }
-    return {f"{PREFIX}{k}".encode(): v.encode() for k, v in meta.items()}
+    out = {f"{PREFIX}{k}".encode(): json.dumps(v, sort_keys=True).encode() for k, v in meta.items()}
+    out[f"{PREFIX}env".encode()] = env.canonical_json().encode()  # JSON already, canonical
+    return dict(sorted(out.items()))
 
 
 def decode_metadata(raw: dict | None) -> dict:
+    """The ``lmln.*`` values of a Parquet footer, each parsed as JSON (a value that is not,
+    from a foreign or a version-1 file, stays a string)."""
     out = {}
     for k, v in (raw or {}).items():
         key = k.decode(errors="replace")
         if key.startswith(PREFIX):
-            out[key[len(PREFIX):]] = v.decode(errors="replace")
-    for k in ("params", "seed", "versions", "extra"):
-        if k in out:
-            with contextlib.suppress(json.JSONDecodeError):
-                out[k] = json.loads(out[k])
+            text = v.decode(errors="replace")
+            try:
+                out[key[len(PREFIX):]] = json.loads(text)
+            except json.JSONDecodeError:
+                out[key[len(PREFIX):]] = text
     return out
 
 

@@ -1,15 +1,23 @@
-"""The content-addressed cache and the run-cache, under ``.pipeline/``.
+"""The content-addressed cache and the run-cache, in DVC's format and location.
 
-* ``.pipeline/cache/files/md5/ab/cdef...`` holds every version of every output
-  once (DVC's layout); a directory is stored as its files plus a ``.dir``
-  manifest (the JSON list DVC hashes).
-* ``.pipeline/runs/<key>.json`` maps a stage's (command, dependency hashes,
-  param values) to the outputs it produced, so an identical rerun restores them
-  instead of recomputing: change an obstacle, run, change it back, run again,
-  and the second rerun is a copy.
+Where: with a ``.dvc/`` directory the cache is DVC's (``cache.dir`` of
+``.dvc/config.local`` or ``.dvc/config``, relative to ``.dvc/``; default
+``.dvc/cache``), so ``pipeline`` and ``dvc`` share one workspace; objects that
+an earlier run left in ``.pipeline/cache`` are linked (or copied) over on the
+first run or status after ``dvc init``.  Without ``.dvc/``: ``.pipeline/cache``.
 
-Objects are copied, never hard-linked, so editing a workspace file can never
-corrupt the cache.  Every write is atomic.
+* ``files/md5/ab/cdef...`` holds every version of every output once (DVC 3's
+  layout); a directory is stored as its files plus a ``.dir`` manifest (the
+  JSON list DVC hashes).
+* ``runs/<key[:2]>/<key>/<value>`` is DVC's run-cache: ``key`` is the SHA-256
+  of the stage's lock entry (command, dependency hashes, param values, output
+  paths; sizes left out), ``value`` that of the whole entry with the output
+  hashes, and the file is that entry as YAML.  Either tool restores what the
+  other computed: change an obstacle, run, change it back, and the second
+  rerun is a copy, by ``pipeline run`` or by ``dvc repro``.
+
+Objects are copied into the workspace, never linked, so editing a workspace
+file can never corrupt the cache.  Every write is atomic and keeps the umask.
 """
 
 from __future__ import annotations
@@ -22,15 +30,67 @@ from pathlib import Path
 
 from .hashing import STATE_DIR, HashInfo, dir_manifest
 
-CACHE_DIR = f"{STATE_DIR}/cache/files/md5"
-RUNS_DIR = f"{STATE_DIR}/runs"
+OWN_CACHE = f"{STATE_DIR}/cache"
+DVC_DIR = ".dvc"
+MIGRATED = f"{STATE_DIR}/cache-linked-to"
+
+
+def _dvc_config_cache_dir(dvc_dir: Path) -> str | None:
+    """``cache.dir`` from DVC's config files (config.local wins), or None."""
+    found = None
+    for name in ("config", "config.local"):
+        try:
+            text = (dvc_dir / name).read_text()
+        except OSError:
+            continue
+        section = None
+        for raw in text.splitlines():
+            line = raw.strip()
+            if not line or line[0] in "#;":
+                continue
+            if line.startswith("["):
+                section = line.strip("[]").strip("'\" ")
+                continue
+            key, eq, value = line.partition("=")
+            if eq and section == "cache" and key.strip() == "dir":
+                found = value.strip().strip("'\"")
+    return found
+
+
+def cache_root(root: Path) -> Path:
+    """The cache directory the workspace at ``root`` uses (see the module docstring)."""
+    root = Path(root)
+    dvc_dir = root / DVC_DIR
+    if dvc_dir.is_dir():
+        configured = _dvc_config_cache_dir(dvc_dir)
+        return (dvc_dir / configured) if configured else dvc_dir / "cache"
+    return root / OWN_CACHE
+
+
+def dvc_active(root: Path) -> bool:
+    return (Path(root) / DVC_DIR).is_dir()
+
+
+def _dict_filter(d, exclude):
+    if isinstance(d, list):
+        return [_dict_filter(e, exclude) for e in d]
+    if isinstance(d, dict):
+        return {k: _dict_filter(v, exclude) for k, v in d.items() if k not in exclude}
+    return d
+
+
+def _dvc_sha256(d) -> str:
+    """DVC's ``dict_sha256(d, exclude=["size", "nfiles"])`` (dvc/stage/cache.py)."""
+    data = json.dumps(_dict_filter(d, ("size", "nfiles")), sort_keys=True).encode("utf-8")
+    return hashlib.sha256(data).hexdigest()
 
 
 class Cache:
     def __init__(self, root: Path):
         self.root = Path(root)
-        self.base = self.root / CACHE_DIR
-        self.runs = self.root / RUNS_DIR
+        self.dir = cache_root(self.root)
+        self.base = self.dir / "files" / "md5"
+        self.runs = self.dir / "runs"
 
     # -- objects ----------------------------------------------------------
     def object_path(self, md5: str) -> Path:
@@ -71,7 +131,11 @@ class Cache:
         return self.object_path(md5).read_bytes()
 
     def restore(self, rel: str, info: HashInfo) -> None:
-        """Make the workspace's ``rel`` the cached version ``info`` (atomically per file)."""
+        """Make the workspace's ``rel`` the cached version ``info`` (atomically per file).
+
+        ``copyfile`` creates files with the umask's mode (cache objects may be
+        read-only: DVC protects them), as ``dvc checkout`` does.
+        """
         dst = self.root / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         if not info.is_dir:
@@ -91,28 +155,92 @@ class Cache:
         os.replace(staging, dst)
         shutil.rmtree(old, ignore_errors=True)
 
-    # -- run-cache --------------------------------------------------------
+    # -- DVC's run-cache ----------------------------------------------------
     @staticmethod
-    def run_key(entry: dict) -> str:
-        """DVC-like run-cache key: the command, each dependency's hash, the param values."""
-        key = {"cmd": entry["cmd"],
-               "deps": [[d["path"], d.get("md5")] for d in entry.get("deps", [])],
-               "params": entry.get("params", {})}
-        return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+    def run_key(entry: dict, out_paths: list[str]) -> str:
+        """DVC's run-cache key: the lock entry with its outputs as bare paths, sizes left out."""
+        key = {k: v for k, v in entry.items() if k != "outs"}
+        key["outs"] = list(out_paths)
+        return _dvc_sha256(key)
+
+    @staticmethod
+    def _hashable(entry: dict) -> bool:
+        """DVC caches a run only with a command, deps (all hashed) and outputs."""
+        deps = entry.get("deps") or []
+        return bool(entry.get("cmd") and deps and entry.get("outs")) and all("md5" in d for d in deps)
 
     def save_run(self, entry: dict) -> None:
-        path = self.runs / f"{self.run_key(entry)}.json"
+        if not self._hashable(entry):
+            return
+        from .lockfile import dvc_yaml_text
+
+        key = self.run_key(entry, [o["path"] for o in entry["outs"]])
+        path = self.runs / key[:2] / key / _dvc_sha256(entry)
+        if path.is_file():
+            return
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"outs": entry["outs"]}, sort_keys=True))
+        tmp.write_text(dvc_yaml_text(entry))
         os.replace(tmp, path)
 
-    def lookup_run(self, entry: dict) -> list[dict] | None:
-        path = self.runs / f"{self.run_key(entry)}.json"
-        try:
-            outs = json.loads(path.read_text())["outs"]
-        except (OSError, ValueError, KeyError):
+    def lookup_run(self, entry: dict, out_paths: list[str]) -> list[dict] | None:
+        """The outputs of the newest run-cache entry for ``entry`` whose objects are all cached."""
+        if not self._hashable({**entry, "outs": out_paths}):
             return None
-        if all(self.has(HashInfo(o["md5"], o.get("size", 0), o.get("nfiles"))) for o in outs):
-            return outs
+        key = self.run_key(entry, out_paths)
+        try:
+            files = sorted(self.runs.joinpath(key[:2], key).iterdir(),
+                           key=lambda f: f.stat().st_mtime, reverse=True)
+        except OSError:
+            return None
+        import yaml
+
+        for f in files:
+            if f.name.startswith("."):
+                continue
+            try:
+                outs = yaml.safe_load(f.read_text())["outs"]
+                infos = [HashInfo(o["md5"], o.get("size", 0), o.get("nfiles")) for o in outs]
+            except (OSError, yaml.YAMLError, TypeError, KeyError):
+                continue
+            if sorted(o["path"] for o in outs) == sorted(out_paths) and all(map(self.has, infos)):
+                return outs
+            return None  # DVC, too, looks at the newest entry only
         return None
+
+    # -- one workspace with DVC ----------------------------------------------
+    def link_own_cache(self) -> int:
+        """With ``.dvc/``: link (or copy) the objects and runs that only ``.pipeline/cache``
+        holds into DVC's cache, once.  Returns how many files were brought over."""
+        own = (self.root / OWN_CACHE).resolve()
+        if not dvc_active(self.root) or not own.is_dir() or own == self.dir.resolve():
+            return 0
+        stamp = self.root / MIGRATED
+        target = str(self.dir.resolve())
+        try:
+            if stamp.read_text() == target:
+                return 0
+        except OSError:
+            pass
+        n = 0
+        for sub in ("files", "runs"):
+            src_top = own / sub
+            for dirpath, _dirs, files in os.walk(src_top):
+                for name in files:
+                    if name.startswith("."):
+                        continue
+                    src = Path(dirpath) / name
+                    dst = self.dir / sub / src.relative_to(src_top)
+                    if dst.exists():
+                        continue
+                    dst.parent.mkdir(parents=True, exist_ok=True)
+                    try:
+                        os.link(src, dst)
+                    except OSError:
+                        tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+                        shutil.copyfile(src, tmp)
+                        os.replace(tmp, dst)
+                    n += 1
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(target)
+        return n

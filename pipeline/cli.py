@@ -34,12 +34,28 @@ class _Group(click.Group):
             sys.exit(128 + signal.SIGINT)
 
 
+def _quiet_env() -> None:
+    """Stages started from here say nothing either (progress bars, report lines)."""
+    import os
+
+    os.environ["PIPELINE_QUIET"] = "1"
+
+
 @click.group(cls=_Group)
+@click.version_option(package_name="lmln-pipeline", prog_name="pipeline",
+                      message="%(prog)s %(version)s")
 @click.option("-v", "--verbose", is_flag=True, help="Show tracebacks and debug output.")
+@click.option("-q", "--quiet", is_flag=True, help="Print nothing but errors (exit codes say the rest).")
 @click.pass_context
-def main(ctx, verbose):
+def main(ctx, verbose, quiet):
     """Reproducible RRT datasets and hierarchical midpoint networks (L-MLN)."""
-    ctx.obj = {"verbose": verbose}
+    ctx.obj = {"verbose": verbose, "quiet": quiet}
+    if quiet:
+        _quiet_env()
+
+
+def _dump(obj) -> None:
+    click.echo(json.dumps(obj, indent=2, sort_keys=True, default=str))
 
 
 @main.command()
@@ -48,40 +64,64 @@ def main(ctx, verbose):
 @click.option("--single", is_flag=True, help="Run TARGET alone, not its upstream stages.")
 @click.option("--force", is_flag=True, help="Run even stages that are up to date.")
 @click.option("--dry", is_flag=True, help="Print what would run, run nothing.")
+@click.option("-q", "--quiet", is_flag=True, help="Print nothing but errors.")
 @click.pass_context
-def run(ctx, target, downstream, single, force, dry):
+def run(ctx, target, downstream, single, force, dry, quiet):
     """Run what is stale: 'all' (default) or one STAGE of dvc.yaml with its upstream stages."""
     from . import dag as dagmod, runner
 
+    quiet = quiet or ctx.obj["quiet"]
+    if quiet:
+        _quiet_env()
     d = dagmod.load_dag(Path("."))
     runner.run(d, target, downstream=downstream, single=single, force=force, dry=dry,
-               verbose=ctx.obj["verbose"], echo=click.echo)
+               verbose=ctx.obj["verbose"], echo=(lambda *a, **k: None) if quiet else click.echo)
 
 
 @main.command()
-def status():
-    """Say, per stage, why it is stale, or that everything is up to date."""
+@click.option("--json", "as_json", is_flag=True, help="Print the status as JSON.")
+@click.option("-q", "--quiet", is_flag=True, help="Print nothing; the exit code says it.")
+@click.pass_context
+def status(ctx, as_json, quiet):
+    """Say, per stage, why it is stale, or that everything is up to date.
+
+    Exits 0 when everything is up to date and 1 when any stage is stale (as
+    `dvc status -q`), so a script or CI job can gate on it.
+    """
     from . import dag as dagmod, runner
 
     d = dagmod.load_dag(Path("."))
     stale = [s for s in runner.status(d) if s.stale]
-    if not stale:
+    if as_json:
+        _dump({"up_to_date": not stale, "stale": {s.name: s.reasons for s in stale}})
+    elif quiet or ctx.obj["quiet"]:
+        pass
+    elif not stale:
         click.echo("Data and pipelines are up to date.")
-        return
-    for s in stale:
-        click.echo(f"{s.name}:")
-        for r in s.reasons:
-            click.echo(f"    {r}")
+    else:
+        for s in stale:
+            click.echo(f"{s.name}:")
+            for r in s.reasons:
+                click.echo(f"    {r}")
+    if stale:
+        sys.exit(1)
 
 
 @main.command()
 @click.option("--mermaid", is_flag=True, help="Print the graph as a Mermaid flowchart.")
-def dag(mermaid):
-    """Show the stage graph of dvc.yaml."""
+@click.option("--json", "as_json", is_flag=True, help="Print the graph as JSON.")
+def dag(mermaid, as_json):
+    """Show the stage graph of dvc.yaml: each stage, in order, with the stages it reads from."""
     from . import dag as dagmod
 
     d = dagmod.load_dag(Path("."))
     order = dagmod.topo_order(d)
+    if as_json:
+        _dump({"stages": {n: {"cmd": d.stages[n].cmd, "upstream": list(d.upstream(n)),
+                              "deps": list(d.stages[n].deps), "outs": list(d.stages[n].outs)}
+                          for n in order},
+               "order": order, "edges": [[u, n] for n in order for u in d.upstream(n)]})
+        return
     if mermaid:
         click.echo("flowchart TD")
         for n in order:
@@ -97,10 +137,14 @@ def dag(mermaid):
 
 @main.command()
 @click.argument("file", type=click.Path(dir_okay=True))
-def inspect(file):
+@click.option("--json", "as_json", is_flag=True, help="Print it as JSON.")
+def inspect(file, as_json):
     """Print an artefact's metadata (how it was made) and a summary of its contents."""
-    from .inspect import describe
+    from .inspect import describe, inspect_data
 
+    if as_json:
+        _dump(inspect_data(Path(file)))
+        return
     click.echo(describe(Path(file)))
 
 
@@ -166,22 +210,30 @@ def _repair_one(model, path):
 @main.command()
 @click.argument("a", required=False)
 @click.argument("b", required=False)
-def diff(a, b):
+@click.option("--json", "as_json", is_flag=True, help="Print the differences as JSON.")
+def diff(a, b, as_json):
     """Compare two versions (workspace, run:N, a git revision) or two Parquet files.
 
     With no argument: the run before the latest against the workspace; with one:
     that version against the workspace.
     """
     from . import dag as dagmod
-    from .diff import default_pair, diff_files, diff_versions
+    from .diff import data_diff, default_pair, diff_data, diff_files, diff_versions
 
     if a and b and a.endswith(".parquet") and b.endswith(".parquet"):
-        click.echo(diff_files(Path(a), Path(b)))
+        if as_json:
+            diff_files(Path(a), Path(b))  # the existence checks
+            _dump({"a": a, "b": b, "details": data_diff(Path(a), Path(b)).splitlines()})
+        else:
+            click.echo(diff_files(Path(a), Path(b)))
         return
     d = dagmod.load_dag(Path("."))
     if a is None:
         a, b = default_pair(d)
-    click.echo(diff_versions(d, a, b or "workspace"))
+    if as_json:
+        _dump(diff_data(d, a, b or "workspace"))
+    else:
+        click.echo(diff_versions(d, a, b or "workspace"))
 
 
 @main.command(name="import")

@@ -104,53 +104,94 @@ def _open_version_file(cache: Cache, root: Path, entry: dict, label: str) -> byt
     if label == "workspace":
         return (root / entry["path"]).read_bytes()
     raise ArtifactError(f"{entry['path']} of {label} (md5 {entry['md5']}) is not in the cache "
-                        f"(.pipeline/cache); it was made elsewhere")
+                        f"({cache.dir}); it was made elsewhere")
 
 
-def diff_versions(dag: Dag, a: str, b: str) -> str:
+def diff_data(dag: Dag, a: str, b: str) -> dict:
+    """What changed from version ``a`` to ``b``, as plain data (``pipeline diff --json``).
+
+    ``params``: ``{key: {"old": v, "new": v}}`` (a side is absent where the key is);
+    ``artefacts``: ``{path: {"change": added|removed|modified, "old_md5", "new_md5",
+    "details": [lines], "metrics": {name: {"old", "new", "delta"}}}}``.
+    """
     root = Path(dag.root)
     va, vb = resolve(a, dag), resolve(b, dag)
     cache = Cache(root)
-    lines = [f"diff {va.label} -> {vb.label}"]
     pa_, pb = va.params(), vb.params()
-    changed_params = [k for k in sorted(set(pa_) | set(pb)) if pa_.get(k) != pb.get(k)]
-    lines.append("params:" if changed_params else "params: unchanged")
-    for k in changed_params:
-        lines.append(f"    {k}: {pa_.get(k, '(absent)')} -> {pb.get(k, '(absent)')}")
+    params = {}
+    for k in sorted(set(pa_) | set(pb)):
+        if pa_.get(k) != pb.get(k):
+            params[k] = {**({"old": pa_[k]} if k in pa_ else {}), **({"new": pb[k]} if k in pb else {})}
     oa, ob = va.outs(), vb.outs()
-    changed = [p for p in sorted(set(oa) | set(ob)) if oa.get(p, {}).get("md5") != ob.get(p, {}).get("md5")]
-    lines.append("artefacts:" if changed else "artefacts: unchanged")
-    for path in changed:
-        if path not in oa:
-            lines.append(f"    added     {path}")
+    arts = {}
+    for path in sorted(set(oa) | set(ob)):
+        if oa.get(path, {}).get("md5") == ob.get(path, {}).get("md5"):
             continue
-        if path not in ob:
-            lines.append(f"    removed   {path}")
+        rec = {"change": "added" if path not in oa else "removed" if path not in ob else "modified",
+               "old_md5": oa.get(path, {}).get("md5"), "new_md5": ob.get(path, {}).get("md5")}
+        arts[path] = rec
+        if rec["change"] != "modified":
             continue
-        lines.append(f"    modified  {path}")
         try:
             if path.endswith(".parquet"):
                 old = _open_version_file(cache, root, oa[path], va.label)
                 new = _open_version_file(cache, root, ob[path], vb.label)
-                lines += ["        " + x for x in data_diff(old, new).splitlines()]
+                rec["details"] = data_diff(old, new).splitlines()
             elif path.endswith(".json") and path.startswith("metrics"):
                 old = json.loads(_open_version_file(cache, root, oa[path], va.label))
                 new = json.loads(_open_version_file(cache, root, ob[path], vb.label))
-                lines += ["        " + x for x in metrics_diff(old, new).splitlines()]
+                rec["metrics"] = metrics_changes(old, new)
         except ArtifactError as exc:
-            lines.append(f"        (no data diff: {exc})")
+            rec["error"] = str(exc)
+    return {"a": va.label, "b": vb.label, "params": params, "artefacts": arts}
+
+
+def diff_versions(dag: Dag, a: str, b: str) -> str:
+    d = diff_data(dag, a, b)
+    lines = [f"diff {d['a']} -> {d['b']}"]
+    lines.append("params:" if d["params"] else "params: unchanged")
+    for k, v in d["params"].items():
+        lines.append(f"    {k}: {v.get('old', '(absent)')} -> {v.get('new', '(absent)')}")
+    lines.append("artefacts:" if d["artefacts"] else "artefacts: unchanged")
+    for path, rec in d["artefacts"].items():
+        lines.append(f"    {rec['change']:9s} {path}")
+        if "details" in rec:
+            lines += ["        " + x for x in rec["details"]]
+        if "metrics" in rec:
+            lines += ["        " + x for x in _metrics_text(rec["metrics"]).splitlines()]
+        if "error" in rec:
+            lines.append(f"        (no data diff: {rec['error']})")
     return "\n".join(lines)
 
 
-def metrics_diff(old: dict, new: dict) -> str:
-    out = [f"{'metric':32s} {'old':>14s} {'new':>14s} {'delta':>12s}"]
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def metrics_changes(old: dict, new: dict) -> dict:
+    """Per metric: old, new and (for numbers) delta; unchanged non-numbers are left out."""
+    out = {}
     for k in sorted(set(old) | set(new)):
         o, n = old.get(k), new.get(k)
-        if isinstance(o, (int, float)) and isinstance(n, (int, float)) and not isinstance(o, bool):
-            out.append(f"{k:32s} {o:14.6g} {n:14.6g} {n - o:+12.4g}")
+        if _number(o) and _number(n):
+            out[k] = {"old": o, "new": n, "delta": n - o}
         elif o != n:
-            out.append(f"{k:32s} {str(o):>14s} {str(n):>14s}")
+            out[k] = {"old": o, "new": n}
+    return out
+
+
+def _metrics_text(changes: dict) -> str:
+    out = [f"{'metric':32s} {'old':>14s} {'new':>14s} {'delta':>12s}"]
+    for k, c in changes.items():
+        if "delta" in c:
+            out.append(f"{k:32s} {c['old']:14.6g} {c['new']:14.6g} {c['delta']:+12.4g}")
+        else:
+            out.append(f"{k:32s} {str(c['old']):>14s} {str(c['new']):>14s}")
     return "\n".join(out)
+
+
+def metrics_diff(old: dict, new: dict) -> str:
+    return _metrics_text(metrics_changes(old, new))
 
 
 # ---------------------------------------------------------------------------

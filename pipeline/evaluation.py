@@ -9,11 +9,14 @@ import numpy as np
 
 from .geometry import path_collisions
 
+# metrics/evaluate.json: a function of the model, the data and the params, nothing else
 METRIC_KEYS = ("n_test", "collision_free_rate", "collision_free_rate_repaired",
-               "path_length_ratio_median", "recall_us_per_path", "rrt_ms_per_path",
-               "speedup_vs_rrt", "train_seconds", "oracle_collision_free_rate",
-               "verified_us_per_path", "verified_us_p95", "speedup_verified_vs_rrt", "n_queries",
-               "depth")
+               "path_length_ratio_median", "oracle_collision_free_rate", "n_queries", "depth")
+# reports/evaluate_timing.json: wall-clock figures of this run on this machine, which no
+# stage depends on (they would make dvc.lock change on every rerun)
+TIMING_KEYS = ("recall_us_per_path", "rrt_ms_per_path", "rrt_ms_per_path_median", "speedup_vs_rrt",
+               "train_seconds", "verified_us_per_path", "verified_us_p95", "speedup_verified_vs_rrt",
+               "recall_batch_paths_per_s")
 
 
 def collides(paths_arr: np.ndarray, env) -> np.ndarray:

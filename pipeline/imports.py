@@ -17,7 +17,7 @@ from pathlib import Path
 
 from .dag import Dag
 from .errors import ArtifactError
-from .hashing import STATE_DIR, Hasher
+from .hashing import STATE_DIR, HashInfo, Hasher
 
 IMPORTS = f"{STATE_DIR}/imports.json"
 
@@ -37,16 +37,68 @@ def write_imports(root: Path, doc: dict) -> None:
     os.replace(tmp, p)
 
 
-def valid_imports(dag: Dag, hasher: Hasher) -> dict:
-    """Imports whose workspace file still has the imported hash: {stage: record}."""
-    out = {}
-    for stage, rec in read_imports(dag.root).items():
-        if stage not in dag.stages:
+def _active_env(root: Path):
+    """(name, hash) of the environment params.yaml names, or None if it cannot be read here
+    (``pipeline run`` reports that itself before any stage)."""
+    from .env import load_env
+    from .errors import PipelineError
+    from .params import load_params
+
+    try:
+        env = load_env(Path(root) / load_params(Path(root) / "params.yaml").env)
+    except PipelineError:
+        return None
+    return env.name, env.hash
+
+
+def check_imports(dag: Dag, hasher: Hasher, restore: bool = False) -> tuple[dict, dict]:
+    """The imports that stand, ``{stage: record}``, and the problems of the others,
+    ``{stage: message}``, each message naming the one command that gets out.
+
+    An imported file is kept in the cache: when it is missing or was edited, ``restore``
+    (``pipeline run``) brings the imported version back; ``pipeline status`` says so.  An
+    import made for another environment than the active one does not stand: status flags
+    its stage, and ``pipeline run`` refuses before any stage runs.
+    """
+    from .cache import Cache
+
+    valid, problems = {}, {}
+    records = {k: v for k, v in read_imports(dag.root).items() if k in dag.stages}
+    if not records:
+        return valid, problems
+    active = _active_env(dag.root)
+    cache = Cache(dag.root)
+    for stage, rec in records.items():
+        out = rec["path"]
+        if active and rec.get("env_hash") and rec["env_hash"] != active[1]:
+            problems[stage] = (
+                f"the imported {out} ({rec.get('source')}) was made for environment "
+                f"'{rec.get('env_name')}' (hash {rec['env_hash']}), the active one is '{active[0]}' "
+                f"(hash {active[1]}); `pipeline run {stage} --force` drops the import and computes "
+                f"the stage for the active environment")
             continue
-        info = hasher.path(rec["path"])
+        info = hasher.path(out)
         if info is not None and info.md5 == rec["md5"]:
-            out[stage] = rec
-    return out
+            valid[stage] = rec
+            continue
+        what = "missing" if info is None else "modified"
+        kept = HashInfo(rec["md5"], 0)
+        if cache.has(kept):
+            if restore:
+                cache.restore(out, kept)
+                valid[stage] = rec
+            else:
+                problems[stage] = (f"the imported {out} is {what}; `pipeline run` restores it from "
+                                   f"the cache")
+            continue
+        problems[stage] = (f"the imported {out} is {what} and not in the cache; `pipeline run "
+                           f"{stage} --force` drops the import and computes the stage")
+    return valid, problems
+
+
+def valid_imports(dag: Dag, hasher: Hasher) -> dict:
+    """Imports that stand now: {stage: record}."""
+    return check_imports(dag, hasher)[0]
 
 
 def drop_imports(root: Path, stages) -> list[str]:
@@ -78,9 +130,13 @@ def import_dataset(dag: Dag, src: Path, env) -> str:
     hasher = Hasher(Path(dag.root))
     info = hasher.path(target)
     hasher.save()
+    from .cache import Cache
+
+    Cache(Path(dag.root)).store(target, info)  # kept: a deleted or edited import comes back
     doc = read_imports(dag.root)
     doc[stage] = {"path": target, "md5": info.md5, "source": str(src),
-                  "env_name": meta.get("env_name"), "kind": meta.get("kind")}
+                  "env_name": meta.get("env_name"), "env_hash": meta.get("env_hash"),
+                  "kind": meta.get("kind")}
     write_imports(dag.root, doc)
     return (f"imported {src} as the output of stage '{stage}' ({target}); stages upstream of it "
             f"will be skipped while it is unchanged")

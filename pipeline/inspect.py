@@ -17,15 +17,17 @@ def _fmt(v) -> str:
     return json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else str(v)
 
 
-def describe(path: Path) -> str:
+def inspect_data(path: Path) -> dict:
+    """What ``pipeline inspect --json`` prints: a card or JSON report as it is; for Parquet,
+    rows, row groups, size, the decoded ``lmln.*`` metadata and a summary per column."""
     if path.is_dir():
         card = path / "card.json"
         if not card.is_file():
             raise ArtifactError(f"{path}: a directory without card.json; inspect a Parquet file or "
                                 f"a model directory")
-        return json.dumps(art.read_json(card), indent=2, sort_keys=True)
+        return art.read_json(card)
     if path.suffix == ".json":
-        return json.dumps(art.read_json(path), indent=2, sort_keys=True)
+        return art.read_json(path)
     meta = art.read_metadata(path)
     try:
         pf = pq.ParquetFile(path)
@@ -33,8 +35,19 @@ def describe(path: Path) -> str:
     except (pa.ArrowException, OSError) as exc:
         raise ArtifactError(f"{path}: cannot read its data ({exc}); the file is truncated or "
                             f"corrupted") from None
-    lines = [f"{path}", f"  rows: {table.num_rows}   row groups: {pf.num_row_groups}   "
-             f"size: {path.stat().st_size} bytes"]
+    return {"path": str(path), "rows": table.num_rows, "row_groups": pf.num_row_groups,
+            "size": path.stat().st_size, "metadata": meta,
+            "columns": [{"name": f.name, "type": str(f.type),
+                         "summary": _summary(table.column(f.name)).strip()} for f in table.schema]}
+
+
+def describe(path: Path) -> str:
+    d = inspect_data(path)
+    if "columns" not in d or "metadata" not in d:
+        return json.dumps(d, indent=2, sort_keys=True)
+    meta = d["metadata"]
+    lines = [f"{path}", f"  rows: {d['rows']}   row groups: {d['row_groups']}   "
+             f"size: {d['size']} bytes"]
     if meta:
         lines.append("  made by:")
         for key in ("kind", "stage", "schema_version", "env_name", "env_hash", "seed"):
@@ -46,8 +59,8 @@ def describe(path: Path) -> str:
     else:
         lines.append("  (no lmln metadata: not written by this pipeline)")
     lines.append("  columns:")
-    for field in table.schema:
-        lines.append(f"    {field.name}: {field.type}{_summary(table.column(field.name))}")
+    for c in d["columns"]:
+        lines.append(f"    {c['name']}: {c['type']}" + (f"   {c['summary']}" if c["summary"] else ""))
     return "\n".join(lines)
 
 

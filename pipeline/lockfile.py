@@ -4,10 +4,18 @@ A stage's entry holds its ``cmd``, then ``deps``, ``params`` and ``outs``:
 deps and outs sorted by path, each ``{path, hash: md5, md5, size[, nfiles]}``;
 params by value, grouped under ``params.yaml``.  The file is written
 atomically and only ever for stages that finished.
+
+The text is DVC's own: written by ruamel.yaml configured as DVC configures it
+(``dvc/utils/serialize/_yaml.py``), from plain copies of the entries, so no
+anchors (``&id001``), and the same key order, quoting and line breaks as
+``dvc repro`` or ``dvc commit`` give; ``tests/test_dvc_interop.py`` compares
+the bytes.
 """
 
 from __future__ import annotations
 
+import io
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,10 +45,21 @@ def read_lock(root: Path) -> dict:
     return doc.get("stages") or {}
 
 
+def dvc_yaml_text(doc) -> str:
+    """``doc`` as DVC dumps YAML (its lock file and run-cache entries), byte for byte."""
+    from ruamel.yaml import YAML
+
+    dumper = YAML()  # DVC: YAML() round-trip, default_flow_style False, width 80
+    dumper.default_flow_style = False
+    stream = io.StringIO()
+    # a plain copy: shared sub-dicts (the same params in two stages) would become anchors
+    dumper.dump(json.loads(json.dumps(doc)), stream)
+    return stream.getvalue()
+
+
 def lock_text(stages: dict, order: list[str]) -> str:
     ordered = {name: stages[name] for name in order if name in stages}
-    return yaml.safe_dump({"schema": SCHEMA, "stages": ordered}, sort_keys=False,
-                          default_flow_style=False)
+    return dvc_yaml_text({"schema": SCHEMA, "stages": ordered})
 
 
 def write_lock(root: Path, stages: dict, order: list[str]) -> None:

@@ -1,4 +1,7 @@
-"""Where every artefact lives, relative to the project root (one place, no strings elsewhere)."""
+"""Where every artefact lives, relative to the project root (one place, no strings elsewhere).
+
+The ``*_TIMING`` reports hold wall-clock figures: no stage declares or reads them as a
+dependency or an output, so they never decide what is stale."""
 
 ENDPOINTS = "data/endpoints.parquet"
 PATHS_RAW = "data/paths_raw.parquet"
@@ -13,6 +16,7 @@ MODEL_CARD = "models/lmln/card.json"
 TRAIN_TIMING = "reports/train_timing.json"
 LEARNING_CURVES = "models/lmln/learning_curves.parquet"
 EVAL_METRICS = "metrics/evaluate.json"
+EVAL_TIMING = "reports/evaluate_timing.json"
 EVAL_TABLE = "reports/evaluate.parquet"
 EVAL_MCAP = "reports/evaluate.mcap"
 PLOTS = "plots"

@@ -2,12 +2,26 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
+_OPEN_BARS: list = []  # tqdm bars on screen: a line said meanwhile goes above them
+
+
+def _quiet() -> bool:
+    return os.environ.get("PIPELINE_QUIET") == "1"
+
 
 def say(msg: str) -> None:
-    """One line of a stage's report, on stderr (stdout stays for data)."""
+    """One line of a stage's report, on stderr (stdout stays for data), never glued to a bar."""
+    if _quiet():
+        return
+    if _OPEN_BARS:
+        from tqdm import tqdm
+
+        tqdm.write(msg, file=sys.stderr)
+        return
     print(msg, file=sys.stderr, flush=True)
 
 
@@ -35,9 +49,27 @@ class _Lines:
         pass
 
 
+class _Silent:
+    def update(self, k=1):
+        pass
+
+    def close(self):
+        pass
+
+
 def progress(total: int, desc: str):
+    if _quiet():
+        return _Silent()
     if sys.stderr.isatty():
         from tqdm import tqdm
 
-        return tqdm(total=total, desc=f"  {desc}", unit="pair", leave=False, file=sys.stderr)
+        class _Bar(tqdm):
+            def close(self):
+                if self in _OPEN_BARS:
+                    _OPEN_BARS.remove(self)
+                super().close()
+
+        bar = _Bar(total=total, desc=f"  {desc}", unit="pair", leave=False, file=sys.stderr)
+        _OPEN_BARS.append(bar)
+        return bar
     return _Lines(total, desc)

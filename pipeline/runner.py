@@ -26,8 +26,9 @@ from .cache import Cache
 from .dag import Dag, plan_order, topo_order
 from .errors import ArtifactError, RunLocked, StageFailed, describe_exit
 from .hashing import STATE_DIR, Hasher
-from .imports import drop_imports, superseded, valid_imports
-from .lockfile import current_entry, info_of, lock_text, read_lock, stage_status, write_lock
+from .imports import check_imports, drop_imports, superseded
+from .lockfile import (StageStatus, current_entry, info_of, lock_text, read_lock, stage_status,
+                       write_lock)
 
 RUN_LOCK = f"{STATE_DIR}/run.lock"
 HISTORY = f"{STATE_DIR}/history"
@@ -41,15 +42,11 @@ class StageResult:
     detail: str = ""
 
 
-@contextlib.contextmanager
-def workspace_lock(root: Path):
-    """Hold an exclusive lock on the workspace for the whole run.
+DVC_LOCK = ".dvc/tmp/lock"
 
-    The lock is an ``flock`` on ``.pipeline/run.lock``: the kernel releases it
-    when its process dies, so a run killed with SIGKILL never leaves a lock that
-    blocks the next one; the pid in the file only serves the message.
-    """
-    path = Path(root) / RUN_LOCK
+
+def _flock(path: Path):
+    """An open file holding an exclusive ``flock`` on ``path``, or None if another holds it."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fh = open(path, "a+")
     try:
@@ -58,17 +55,47 @@ def workspace_lock(root: Path):
         fh.seek(0)
         holder = fh.read().strip() or "unknown"
         fh.close()
-        raise RunLocked(f"another `pipeline run` ({holder}) is running in this workspace; wait "
-                        f"for it to finish (outputs are never written by two runs at once)") from None
-    fh.seek(0)
-    fh.truncate()
-    fh.write(f"pid {os.getpid()}, started {time.strftime('%Y-%m-%d %H:%M:%S')}")
-    fh.flush()
+        return None, holder
+    return fh, None
+
+
+@contextlib.contextmanager
+def workspace_lock(root: Path):
+    """Hold an exclusive lock on the workspace for the whole run.
+
+    The lock is an ``flock`` on ``.pipeline/run.lock``: the kernel releases it
+    when its process dies, so a run killed with SIGKILL never leaves a lock that
+    blocks the next one; the pid in the file only serves the message.  Where
+    ``.dvc/`` exists, DVC's own repository lock (``.dvc/tmp/lock``, an ``flock``
+    too, through zc.lockfile) is taken as well, so ``pipeline run`` and
+    ``dvc repro`` exclude each other in both directions.
+    """
+    root = Path(root)
+    held = []
     try:
+        fh, holder = _flock(root / RUN_LOCK)
+        if fh is None:
+            raise RunLocked(f"another `pipeline run` ({holder}) is running in this workspace; wait "
+                            f"for it to finish (outputs are never written by two runs at once)")
+        held.append(fh)
+        if (root / ".dvc").is_dir():
+            dfh, holder = _flock(root / DVC_LOCK)
+            if dfh is None:
+                raise RunLocked(f"a dvc command (`dvc repro`?) holds {DVC_LOCK} (pid {holder}) in this "
+                                f"workspace; wait for it to finish (outputs are never written by two "
+                                f"runs at once)")
+            held.append(dfh)
+        for f in held:
+            f.seek(0)
+            f.truncate()
+            f.write(str(os.getpid()) if f is not held[0] else
+                    f"pid {os.getpid()}, started {time.strftime('%Y-%m-%d %H:%M:%S')}")
+            f.flush()
         yield
     finally:
-        fcntl.flock(fh, fcntl.LOCK_UN)
-        fh.close()
+        for f in held:
+            fcntl.flock(f, fcntl.LOCK_UN)
+            f.close()
 
 
 def _stage_env(verbose: bool) -> dict:
@@ -132,6 +159,7 @@ class Runner:
         self.verbose = verbose
         self.hasher = Hasher(self.root)
         self.cache = Cache(self.root)
+        self.cache.link_own_cache()  # after `dvc init`: what .pipeline/cache holds, into DVC's cache
         self.lock = read_lock(self.root)
 
     def _record(self, name: str) -> dict:
@@ -165,7 +193,7 @@ class Runner:
         probe = current_entry(self.dag, stage, self.hasher, with_outs=False)
         if any("md5" not in d for d in probe.get("deps", [])):
             return False
-        outs = self.cache.lookup_run(probe)
+        outs = self.cache.lookup_run(probe, sorted(stage.outs))
         if outs is None:
             return False
         for out in outs:
@@ -181,7 +209,9 @@ class Runner:
             if force and not dry:
                 for stage in drop_imports(self.root, names):
                     self.echo(f"Dropped the imported dataset of stage '{stage}' (--force)")
-            imported, skip = self.imports(names)
+            imported, skip, problems = self.imports(names, restore=not dry)
+            if problems:
+                raise ArtifactError("; ".join(f"stage '{k}': {v}" for k, v in problems.items()))
             for i, name in enumerate(names):
                 if name in skip:
                     self.echo(f"Stage '{name}' skipped: not needed, an imported dataset downstream replaces its work")
@@ -223,13 +253,16 @@ class Runner:
         self.hasher.save()
         return results
 
-    def imports(self, names: list[str]) -> tuple[dict, set]:
-        """Valid imports, and the stages of ``names`` they make unnecessary."""
-        imported = {k: v for k, v in valid_imports(self.dag, self.hasher).items() if k in names}
+    def imports(self, names: list[str], restore: bool = False) -> tuple[dict, set, dict]:
+        """Imports that stand, the stages of ``names`` they make unnecessary, and the
+        problems of the imports that do not stand (see :func:`check_imports`)."""
+        valid, problems = check_imports(self.dag, self.hasher, restore=restore)
+        imported = {k: v for k, v in valid.items() if k in names}
+        problems = {k: v for k, v in problems.items() if k in names}
         if not imported:
-            return {}, set()
+            return {}, set(), problems
         sinks = [n for n in names if not any(d in names for d in self.dag.downstream(n))]
-        return imported, superseded(self.dag, names, imported, sinks)
+        return imported, superseded(self.dag, names, imported, sinks), problems
 
     def _save_history(self) -> None:
         """Keep a copy of dvc.lock per run, for `pipeline diff run:N`."""
@@ -251,8 +284,9 @@ def status(dag: Dag) -> list:
     """Per stage, why it is stale; imported stages and those they supersede are not."""
     runner = Runner(dag, echo=lambda *_: None)
     names = topo_order(dag)
-    imported, skip = runner.imports(names)
-    out = [stage_status(dag, dag.stages[n], runner.lock.get(n), runner.hasher)
+    imported, skip, problems = runner.imports(names)
+    out = [StageStatus(n, [problems[n]]) if n in problems else
+           stage_status(dag, dag.stages[n], runner.lock.get(n), runner.hasher)
            for n in names if n not in imported and n not in skip]
     runner.hasher.save()
     return out

@@ -137,36 +137,49 @@ def run_evaluate(params: Params, root: Path = Path(".")) -> dict:
     ratios = [path_length(repaired[int(i)]) / path_length(rrt[int(i)][1])
               for j, i in enumerate(ids) if rrt_ok[j] and repaired_ok[j]
               and path_length(rrt[int(i)][1]) > 0]
-    train_timing = art.read_json(root / paths.TRAIN_TIMING)
     recall_us = timing["single_us_median"]
     rrt_ms = float(np.mean(rrt_s) * 1e3)
     verified_us = float(np.median(verified_s) * 1e6)
     counts = {r: reasons.count(r) for r in ("corner_cut", "route", "imprecise", "no_reference")}
-    metrics = {
+    metrics = {  # deterministic: a rerun on the same model and data gives the same bytes
         "n_test": int(n_test),
         "collision_free_rate": float(verified.mean()),
         "collision_free_rate_repaired": float(repaired_ok.mean()),
         "path_length_ratio_median": float(np.median(ratios)) if ratios else None,
-        "recall_us_per_path": recall_us,
-        "rrt_ms_per_path": rrt_ms,
-        "speedup_vs_rrt": rrt_ms * 1e3 / recall_us,
-        "train_seconds": float(train_timing["train_seconds"]),
         "oracle_collision_free_rate": float(oracle_ok[has_ref].mean()) if has_ref.any() else None,
-        "verified_us_per_path": verified_us,
-        "verified_us_p95": float(np.percentile(verified_s, 95) * 1e6),
-        "speedup_verified_vs_rrt": float(np.median(rrt_s) * 1e6) / verified_us,
         "n_queries": int(n_q),
         "depth": model.depth,
         "experts": model.experts,
         "failure_reasons": counts,
-        "recall_batch_paths_per_s": timing["batch_paths_per_s"],
         "rrt_solved_rate": float(rrt_ok.mean()),
-        "rrt_ms_per_path_median": float(np.median(rrt_s) * 1e3),
         "repair_methods": {m: sum(1 for v in method.values() if v == m)
                            for m in sorted(set(method.values()))},
         "environment": env.name,
     }
     art.write_json(root / paths.EVAL_METRICS, metrics)
+    # wall-clock figures: a report beside the outputs that nothing depends on; the train
+    # stage's time is copied when its report is here (not after a restore from the cache)
+    try:
+        train_seconds = float(art.read_json(root / paths.TRAIN_TIMING)["train_seconds"])
+    except (ArtifactError, KeyError, TypeError, ValueError):
+        train_seconds = None
+    timings = {
+        "recall_us_per_path": recall_us,
+        "rrt_ms_per_path": rrt_ms,
+        "speedup_vs_rrt": rrt_ms * 1e3 / recall_us,
+        "train_seconds": train_seconds,
+        "verified_us_per_path": verified_us,
+        "verified_us_p95": float(np.percentile(verified_s, 95) * 1e6),
+        "speedup_verified_vs_rrt": float(np.median(rrt_s) * 1e6) / verified_us,
+        "recall_batch_paths_per_s": timing["batch_paths_per_s"],
+        "rrt_ms_per_path_median": float(np.median(rrt_s) * 1e3),
+        "per_query": {"pair_id": [int(i) for i in ids],
+                      "verified_us": [float(v * 1e6) for v in verified_s],
+                      "rrt_us": [float(v * 1e6) for v in rrt_s]},
+        "note": "wall-clock times vary run to run; they are kept out of metrics/evaluate.json "
+                "and reports/evaluate.parquet",
+    }
+    art.write_json(root / paths.EVAL_TIMING, timings)
 
     # 6. per-query table, plots, MCAP
     out_rows = []
@@ -176,8 +189,7 @@ def run_evaluate(params: Params, root: Path = Path(".")) -> dict:
                          "repaired": repaired[pid], "repair": method[pid], "rrt": rrt[pid][1],
                          "rrt_status": rrt[pid][0], "fresh": pid < 0, "expert": int(expert[j]),
                          "oracle_collided": bool(not oracle_ok[j]) if has_ref[j] else None,
-                         "failure": reasons[j], "verified_us": float(verified_s[j] * 1e6),
-                         "rrt_us": float(rrt_s[j] * 1e6)})
+                         "failure": reasons[j]})
     _write_table(root / paths.EVAL_TABLE, out_rows, env, params)
     _write_plots(root, env, model, oracle[:n_test], recalled, hit, rrt, ids, ep)
     write_evaluation_mcap(root / paths.EVAL_MCAP, env, out_rows)
@@ -187,10 +199,10 @@ def run_evaluate(params: Params, root: Path = Path(".")) -> dict:
         f"{(metrics['oracle_collision_free_rate'] or 0) * 100:.1f}%; "
         f"{metrics['collision_free_rate_repaired'] * 100:.1f}% after repair"
         f"{'; failures: ' + why if why else ''}); verified path {verified_us:.1f} us median "
-        f"(p95 {metrics['verified_us_p95']:.0f} us) vs RRT {metrics['rrt_ms_per_path_median']:.2f} ms "
-        f"(x{metrics['speedup_verified_vs_rrt']:.0f}); length ratio "
+        f"(p95 {timings['verified_us_p95']:.0f} us) vs RRT {timings['rrt_ms_per_path_median']:.2f} ms "
+        f"(x{timings['speedup_verified_vs_rrt']:.0f}); length ratio "
         f"{metrics['path_length_ratio_median'] or float('nan'):.3f}")
-    return metrics
+    return {**metrics, **timings}
 
 
 def _write_table(target, rows, env, params):
@@ -204,8 +216,6 @@ def _write_table(target, rows, env, params):
         "expert": pa.array([r["expert"] for r in rows], pa.int32()),
         "oracle_collided": pa.array([r["oracle_collided"] for r in rows], pa.bool_()),
         "failure": pa.array([r["failure"] for r in rows], pa.string()),
-        "verified_us": pa.array([r["verified_us"] for r in rows], pa.float64()),
-        "rrt_us": pa.array([r["rrt_us"] for r in rows], pa.float64()),
         "recalled": art.paths_array([r["recalled"] for r in rows], dim),
         "repaired": art.paths_array([r["repaired"] for r in rows], dim),
         "rrt": art.paths_array([r["rrt"] for r in rows], dim),

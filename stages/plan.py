@@ -126,7 +126,9 @@ def run_plan(params: Params, root: Path = Path(".")) -> dict:
     jobs = _plan_jobs(env, params, pair_ids, starts, goals, done)
     todo_chunks = [c for c in range(n_chunks) if c not in done]
     results = run_chunks(jobs, params.resources, "plan", timeout=timeout, total=todo)
-    for chunk, rows in zip(todo_chunks, results):  # results come in job order
+    for chunk, rows in zip(todo_chunks, results, strict=True):  # results come in job order
+        # (strict: the generator is run to its end, so its progress bar is closed before the
+        # summary line; a plain zip would stop one step early and leave the bar on screen)
         t = _raw_rows_table(rows, env.dimension)
         t = t.append_column("seconds", pa.array([r[5] for r in rows], pa.float64()))
         art.write_table(part / f"chunk-{chunk:06d}.parquet", t.cast(schema), {})

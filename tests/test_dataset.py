@@ -92,10 +92,13 @@ def test_artifacts_carry_their_provenance(ws2d):
         meta = art.read_metadata(ws2d.file(rel))
         assert meta["schema_version"] == art.SCHEMA_VERSION
         assert meta["kind"] == kind and meta["stage"] == stage
-        assert meta["env_name"] == "tiny2d" and json.loads(meta["env"])["name"] == "tiny2d"
+        assert meta["env_name"] == "tiny2d" and meta["env"]["name"] == "tiny2d"
         assert meta["seed"] == params.seed
         assert meta["versions"]["ompl"] == "2.0.1"
         assert isinstance(meta["params"], dict)
+        raw = pq.read_schema(ws2d.file(rel)).metadata
+        lmln = {k: v for k, v in raw.items() if k.startswith(b"lmln.")}
+        assert len(lmln) == 10 and all(json.loads(v) is not None for v in lmln.values())  # JSON, all
     out = ws2d.cli("inspect", paths.MIDPOINTS, check=True).stdout
     assert "kind: midpoints" in out and "env_name: tiny2d" in out and "network: int32" in out
 

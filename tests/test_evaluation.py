@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from conftest import TINY_2D
 from pipeline import paths
 from pipeline.env import parse_env
-from pipeline.evaluation import METRIC_KEYS, collides, path_ok
+from pipeline.evaluation import METRIC_KEYS, TIMING_KEYS, collides, path_ok
 from pipeline.parallel import run_in_subprocess
 from pipeline.mcap_export import write_evaluation_mcap
 from pipeline.repair import repair_chunk
@@ -98,11 +98,15 @@ def test_run_all_end_to_end(request, fixture):
     assert 0 <= metrics["collision_free_rate"] <= metrics["collision_free_rate_repaired"] <= 1
     assert metrics["collision_free_rate_repaired"] == 1.0  # RRT solved every test pair here
     assert metrics["rrt_solved_rate"] == 1.0
-    assert metrics["recall_us_per_path"] > 0 and metrics["speedup_vs_rrt"] > 1
     assert metrics["n_queries"] == 8 and metrics["depth"] == 2
     assert 0 <= metrics["oracle_collision_free_rate"] <= 1
-    assert metrics["verified_us_per_path"] <= metrics["verified_us_p95"]
-    assert metrics["speedup_verified_vs_rrt"] > 0
+    assert not set(TIMING_KEYS) & set(metrics)  # wall-clock figures are no result
+    timing = json.loads(ws.file(paths.EVAL_TIMING).read_text())
+    assert set(TIMING_KEYS) <= set(timing) and timing["train_seconds"] > 0
+    assert timing["recall_us_per_path"] > 0 and timing["speedup_vs_rrt"] > 1
+    assert timing["verified_us_per_path"] <= timing["verified_us_p95"]
+    assert timing["speedup_verified_vs_rrt"] > 0
+    assert len(timing["per_query"]["verified_us"]) == metrics["n_queries"]
     # every query the network could not answer has a reason, and only those
     unanswered = round((1 - metrics["collision_free_rate"]) * metrics["n_queries"])
     assert sum(metrics["failure_reasons"].values()) == unanswered

@@ -263,7 +263,7 @@ def test_sigkill_at_any_point_then_run_all_gives_the_same_results(done, tmp_path
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
         status = ws.cli("status")
-        assert status.returncode == 0 and "Traceback" not in status.stderr
+        assert status.returncode in (0, 1) and "Traceback" not in status.stderr  # 1: stale
         # truthful: a stage reported up to date has exactly the outputs its lock entry records
         lock = yaml.safe_load(ws.file("dvc.lock").read_text()) if ws.file("dvc.lock").exists() else None
         stale = {ln[:-1] for ln in status.stdout.splitlines() if ln.endswith(":") and not ln[0].isspace()}
@@ -272,7 +272,7 @@ def test_sigkill_at_any_point_then_run_all_gives_the_same_results(done, tmp_path
                 for out in entry["outs"]:
                     assert ws.file(out["path"]).exists(), (delay, name, out["path"])
     ws.cli("run", "all", check=True)
-    assert ws.cli("status", check=True).stdout.strip() == "Data and pipelines are up to date."
+    assert ws.cli("status").stdout.strip() == "Data and pipelines are up to date."
     got = {p: hashlib.md5(ws.file(p).read_bytes()).hexdigest() for p in DETERMINISTIC}
     assert got == reference
 
@@ -391,7 +391,7 @@ def test_full_disk_keeps_the_previous_artefact(small_disk):
     assert "Traceback" not in proc.stderr
     assert ws.file(paths.PATHS_RAW).read_bytes() == before
     assert not [p for p in (ws.path / "data").iterdir() if p.name.endswith(".tmp")]
-    assert "plan:" in ws.cli("status", check=True).stdout  # still stale, truthfully
+    assert "plan:" in ws.cli("status").stdout  # still stale, truthfully
 
 
 def test_read_only_output_folder_keeps_the_previous_artefact(small_disk):

@@ -56,7 +56,7 @@ def test_directory_hash_as_dvc_computes_it(tmp_path):
 
 def test_up_to_date_stages_are_skipped_and_force_reruns(ws2d):
     ws2d.cli("run", "midpoints", check=True)
-    assert ws2d.cli("status", check=True).stdout.splitlines()[0] == "train:"
+    assert ws2d.cli("status").stdout.splitlines()[0] == "train:"
     out = ws2d.cli("run", "midpoints", check=True).stdout
     assert all(f"Stage '{s}' is up to date, skipping" in out for s in DATASET)
     out = ws2d.cli("run", "filter", "--single", "--force", check=True).stdout
@@ -72,7 +72,7 @@ def test_status_says_why(ws2d):
     ws2d.file("params.yaml").write_text(yaml.safe_dump(params))
     ws2d.file(paths.PATHS_SMOOTH).unlink()
     ws2d.file(paths.ENDPOINTS).write_bytes(ws2d.file(paths.ENDPOINTS).read_bytes() + b"x")
-    out = ws2d.cli("status", check=True).stdout
+    out = ws2d.cli("status").stdout
     assert "filter:\n    param filter.max_std changed: 2.0 -> 1.5" in out
     assert "smooth:\n    output missing: data/paths_smooth.parquet" in out
     assert "sample:\n    output modified: data/endpoints.parquet" in out
@@ -80,7 +80,7 @@ def test_status_says_why(ws2d):
     dvc = yaml.safe_load(ws2d.file("dvc.yaml").read_text())
     dvc["stages"]["midpoints"]["cmd"] = "python -m stages.midpoints  # v2"
     ws2d.file("dvc.yaml").write_text(yaml.safe_dump(dvc, sort_keys=False))
-    out = ws2d.cli("status", check=True).stdout
+    out = ws2d.cli("status").stdout
     assert "command changed" in out
     out = ws2d.cli("run", "midpoints", "--dry", check=True).stdout
     assert "would run stage 'sample'" in out and "would run stage 'filter'" in out
@@ -111,7 +111,7 @@ def test_obstacle_edit_then_revert_restores_from_the_run_cache(ws2d):
     moved = yaml.safe_load(original)
     moved["obstacles"][0]["box"]["high"] = [0.25, 0.2]
     env_file.write_text(yaml.safe_dump(moved))
-    out = ws2d.cli("status", check=True).stdout
+    out = ws2d.cli("status").stdout
     assert all(f"{s}:\n    dependency modified: data/envs/tiny2d.yaml" in out for s in DATASET)
     out = ws2d.cli("run", "midpoints", check=True).stdout
     assert out.count("Running stage") == 5
@@ -122,7 +122,7 @@ def test_obstacle_edit_then_revert_restores_from_the_run_cache(ws2d):
     assert time.monotonic() - t0 < 10
     assert out.count("restored from the run-cache") == 5 and "Running stage" not in out
     assert {p: ws2d.file(p).read_bytes() for p in before} == before
-    assert ws2d.cli("status", check=True).stdout.startswith("train:")
+    assert ws2d.cli("status").stdout.startswith("train:")
     diff = ws2d.cli("diff", "run:1", "run:2", check=True).stdout
     assert "modified  data/paths_raw.parquet" in diff and "path length: mean" in diff
     assert "N1 midpoints" in diff
@@ -160,7 +160,28 @@ def test_import_a_shared_dataset(ws2d, tmp_path):
     out = other.cli("run", "all", check=True).stdout
     assert "Running stage 'plan'" not in out and "Running stage 'train'" in out
     assert "Stage 'midpoints' uses the imported" in out
-    assert other.cli("status", check=True).stdout.strip() == "Data and pipelines are up to date."
+    assert other.cli("status").stdout.strip() == "Data and pipelines are up to date."
+    # the import is kept in the cache: deleted, it comes back, and nothing is planned
+    other.file(paths.MIDPOINTS).unlink()
+    st = other.cli("status")
+    assert st.returncode == 1 and "the imported data/midpoints.parquet is missing; `pipeline run` " \
+        "restores it from the cache" in st.stdout
+    out = other.cli("run", "all", check=True).stdout
+    assert "Running stage" not in out and "Stage 'midpoints' uses the imported" in out
+    assert other.file(paths.MIDPOINTS).read_bytes() == shared.read_bytes()
+    # an environment edit: status flags the imported stage, run refuses at once, one command out
+    env_rel = "data/envs/tiny2d.yaml"
+    doc = yaml.safe_load(other.file(env_rel).read_text())
+    doc["obstacles"][2]["sphere"]["radius"] = 0.13
+    other.file(env_rel).write_text(yaml.safe_dump(doc))
+    st = other.cli("status")
+    escape = "`pipeline run midpoints --force` drops the import"
+    assert st.returncode == 1 and "midpoints:" in st.stdout and escape in st.stdout, st.stdout
+    assert "made for environment 'tiny2d'" in st.stdout
+    bad = other.cli("run", "all")
+    assert bad.returncode == 6 and escape in bad.stderr and "Running stage" not in bad.stdout
+    out = other.cli("run", "midpoints", "--force", check=True).stdout
+    assert "Dropped the imported dataset of stage 'midpoints'" in out and "Running stage 'plan'" in out
     # a dataset of another environment is refused, naming both
     moved = dict(TINY_2D, name="elsewhere")
     other.write_params(other.write_env(moved))
@@ -191,18 +212,18 @@ def test_sigkill_mid_stage_leaves_it_stale_and_the_next_run_completes(ws2d):
     os.killpg(proc.pid, signal.SIGKILL)  # the runner, the stage and its workers at once
     proc.wait()
     assert not ws2d.file(paths.PATHS_RAW).exists()  # no half-written file under the final name
-    out = ws2d.cli("status", check=True).stdout
+    out = ws2d.cli("status").stdout
     assert "plan:\n    never run" in out and "sample" not in out
     done = ws2d.cli("run", "midpoints", check=True).stdout  # the dead run's lock does not block
     assert "Running stage 'plan'" in done
-    assert ws2d.cli("status", check=True).stdout.startswith("train:")
+    assert ws2d.cli("status").stdout.startswith("train:")
 
 
 def test_a_corrupted_output_is_restored_from_the_cache(ws2d):
     ws2d.cli("run", "plan", check=True)
     good = ws2d.file(paths.PATHS_RAW).read_bytes()
     ws2d.file(paths.PATHS_RAW).write_bytes(b"PAR1 truncated")
-    assert "output modified: data/paths_raw.parquet" in ws2d.cli("status", check=True).stdout
+    assert "output modified: data/paths_raw.parquet" in ws2d.cli("status").stdout
     out = ws2d.cli("run", "plan", check=True).stdout
     assert "Stage 'plan' restored from the run-cache" in out
     assert ws2d.file(paths.PATHS_RAW).read_bytes() == good
@@ -219,7 +240,7 @@ def test_failed_stage_stops_the_run_and_skips_its_dependents(ws2d):
     assert "Skipped stage 'smooth': an upstream stage failed" in out.stdout
     stages = lock(ws2d)["stages"]
     assert "plan" in stages and "filter" not in stages  # finished stages keep their entries
-    assert "filter:\n    never run" in ws2d.cli("status", check=True).stdout
+    assert "filter:\n    never run" in ws2d.cli("status").stdout
 
 
 def test_dag_command(ws2d):

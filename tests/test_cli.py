@@ -1,0 +1,57 @@
+"""The CLI that scripts rely on: --json on status, diff, inspect and dag; --version; -q;
+`pipeline status` exits 1 when anything is stale; the README's dag example is the real output."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+from conftest import PIPELINE, ROOT
+
+STAGES = ["sample", "plan", "filter", "smooth", "midpoints", "train", "evaluate"]
+
+
+def test_version():
+    proc = subprocess.run([*PIPELINE, "--version"], capture_output=True, text=True, check=True)
+    from importlib.metadata import version
+
+    assert proc.stdout.strip() == f"pipeline {version('lmln-pipeline')}"
+
+
+def test_json_outputs_quiet_runs_and_the_status_exit_code(ws2d):
+    proc = ws2d.cli("-q", "run", "sample")
+    assert proc.returncode == 0 and proc.stdout == "" and proc.stderr == "", proc
+    st = ws2d.cli("status")
+    assert st.returncode == 1 and st.stdout.startswith("plan:")
+    q = ws2d.cli("status", "-q")
+    assert q.returncode == 1 and q.stdout == ""
+    doc = json.loads(ws2d.cli("status", "--json").stdout)
+    assert doc["up_to_date"] is False and "sample" not in doc["stale"]
+    assert doc["stale"]["plan"] == ["never run (no entry in dvc.lock)"]
+
+    ws2d.write_params("data/envs/tiny2d.yaml", sample={"n_pairs": 30})
+    ws2d.cli("run", "sample", check=True)
+    d = json.loads(ws2d.cli("diff", "--json", check=True).stdout)
+    assert d["a"] == "run:-2" and d["b"] == "workspace"
+    assert d["params"]["sample.n_pairs"] == {"old": 40, "new": 30}
+    ep = d["artefacts"]["data/endpoints.parquet"]
+    assert ep["change"] == "modified" and "rows: 40 -> 30 (-10)" in ep["details"]
+
+    info = json.loads(ws2d.cli("inspect", "--json", "data/endpoints.parquet", check=True).stdout)
+    assert info["rows"] == 30 and info["metadata"]["kind"] == "endpoints"
+    assert info["metadata"]["params"]["n_pairs"] == 30
+    assert [c["name"] for c in info["columns"]] == ["pair_id", "start", "goal"]
+
+    g = json.loads(ws2d.cli("dag", "--json", check=True).stdout)
+    assert g["order"] == STAGES and ["sample", "plan"] in g["edges"]
+    assert g["stages"]["evaluate"]["upstream"] == ["midpoints", "train"]
+
+
+def test_the_readme_dag_example_is_the_real_output():
+    readme = (ROOT / "README.md").read_text()
+    block = re.search(r"`pipeline dag` prints.*?```\n(.*?)```", readme, re.S).group(1)
+    real = subprocess.run([sys.executable, "-m", "pipeline.cli", "dag"], cwd=ROOT, capture_output=True,
+                          text=True, check=True).stdout
+    assert block == real
