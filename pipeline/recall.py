@@ -82,6 +82,14 @@ class Model:
         self._plan = level_plan(self.depth)
         self._stacked = [(self._stack_level([(w[nets], b[nets][:, None, :]) for w, b in folded]),
                           ia, ib, it) for nets, ia, ib, it in self._expert_plan()]
+        self._stacked_one = []  # per expert: its levels alone, for the gated batched plan
+        for j in range(self.experts):
+            levels = []
+            for nets, ia, ib, it in self._expert_plan():
+                own = nets.reshape(self.experts, -1)[j]
+                levels.append((self._stack_level([(w[own], b[own][:, None, :]) for w, b in folded]),
+                               ia, ib, it))
+            self._stacked_one.append(levels)
         self._tls = threading.local()
         from .env import env_from_json
         from .fastpath import Obstacles
@@ -138,15 +146,18 @@ class Model:
         once, with BLAS held to one thread each so the two kinds of threads do
         not fight over the cores (measured: 0.6 against 1.4 million paths/s).
         """
-        threads = threads or os.cpu_count() or 1
         s, g = self._check_batch(starts, goals)
+        return self._blas_paths(s, g, self._stacked, self.experts, chunk, threads)
+
+    def _blas_paths(self, s, g, stacked, e, chunk=1024, threads=None):
+        threads = threads or os.cpu_count() or 1
         n = len(s)
-        out = np.empty((n, self.experts, 2**self.depth + 1, self.dim), dtype=np.float32)
+        out = np.empty((n, e, 2**self.depth + 1, self.dim), dtype=np.float32)
         spans = [(lo, min(n, lo + chunk)) for lo in range(0, n, chunk)]
 
         def work(span):
             lo, hi = span
-            out[lo:hi] = self._recall_block(s[lo:hi], g[lo:hi])
+            out[lo:hi] = self._recall_block(s[lo:hi], g[lo:hi], stacked, e)
 
         if threads > 1 and len(spans) > 1:
             from concurrent.futures import ThreadPoolExecutor
@@ -168,17 +179,18 @@ class Model:
                              f"{s.shape} and {g.shape}")
         return np.ascontiguousarray(s), np.ascontiguousarray(g)
 
-    def _recall_block(self, s, g):
-        """Recall one chunk for every expert.  Bias rows are folded into the matrices
-        (a constant-1 column rides along), and two ping-pong buffers are reused by every
-        layer: at this size the passes over memory cost more than the arithmetic."""
-        n, dim, e = len(s), self.dim, self.experts
+    def _recall_block(self, s, g, stacked, e):
+        """Recall one chunk for the ``e`` experts whose levels ``stacked`` holds.  Bias rows
+        are folded into the matrices (a constant-1 column rides along), and two ping-pong
+        buffers are reused by every layer: at this size the passes over memory cost more
+        than the arithmetic."""
+        n, dim = len(s), self.dim
         pts = np.empty((2**self.depth + 1, e, n, dim), dtype=np.float32)
         pts[0], pts[-1] = s, g
         k_max = max(len(ia) for _, ia, _, _ in self._plan) * e
-        width = max(m.shape[2] for mats, *_ in self._stacked for m in mats)
+        width = max(m.shape[2] for mats, *_ in stacked for m in mats)
         bufs = [np.empty(k_max * n * max(width, 2 * dim + 1), dtype=np.float32) for _ in range(2)]
-        for (mats, ia, ib, it) in self._stacked:
+        for (mats, ia, ib, it) in stacked:
             k = len(ia)
             x = bufs[0][:e * k * n * (2 * dim + 1)].reshape(e, k, n, 2 * dim + 1)
             x[:, :, :, :dim] = pts[ia].transpose(1, 0, 2, 3)
@@ -222,12 +234,50 @@ class Model:
 
         s, g = self._check_batch(starts, goals)
         n = len(s)
+        if self._use_gate and n >= 256:
+            return self._plan_gated(s, g)
         out = np.empty((n, 2**self.depth + 1, self.dim), dtype=np.float32)
         chosen = np.empty(n, dtype=np.int64)
         verified = np.empty(n, dtype=np.bool_)
         if n:
             _plan_many(self._ws, self._bs, self._gws, self._gbs, self._use_gate, self.experts,
                        self.m_e, self.depth, s, g, *self.obstacles.args(), out, chosen, verified)
+        return out, verified, chosen
+
+    def _gate_scores(self, s, g):
+        x = np.concatenate([s, g], axis=1)
+        last = len(self._gws) - 1
+        for i, (w, b) in enumerate(zip(self._gws, self._gbs)):
+            x = x @ w[0].T + b[0]
+            if i < last:
+                np.maximum(x, 0, out=x)
+        return x
+
+    def _plan_gated(self, s, g):
+        """Many queries with BLAS: each query's experts in the gate's order, one rank at a
+        time, only for the queries still unanswered; candidates checked by the compiled
+        exact test.  Same answers as the one-query kernel, up to float rounding."""
+        n, m = len(s), 2**self.depth + 1
+        order = np.argsort(-self._gate_scores(s, g), axis=1, kind="stable")
+        out = np.empty((n, m, self.dim), dtype=np.float32)
+        chosen = order[:, 0].copy()
+        verified = np.zeros(n, dtype=np.bool_)
+        best_len = np.full(n, np.inf)
+        pending = np.arange(n)
+        for r in range(self.experts):
+            if not len(pending):
+                break
+            for e in np.unique(order[pending, r]):
+                idx = pending[order[pending, r] == e]
+                paths = self._blas_paths(s[idx], g[idx], self._stacked_one[e], 1)[:, 0]
+                free = self.obstacles.paths_free(paths)
+                length = np.linalg.norm(np.diff(paths.astype(np.float64), axis=1), axis=2).sum(1)
+                take = free | (length < best_len[idx])
+                out[idx[take]] = paths[take]
+                chosen[idx[take]] = e
+                best_len[idx[take]] = np.where(free[take], -1.0, length[take])
+                verified[idx[free]] = True
+            pending = pending[~verified[pending]]
         return out, verified, chosen
 
     def _buffers(self):

@@ -194,3 +194,20 @@ def test_four_dimensions_end_to_end(workspace):
         assert workspace.file(f"{paths.PLOTS}/{png}").read_bytes()[:4] == b"\x89PNG"
     meta = yaml.safe_load(workspace.file("params.yaml").read_text())
     assert meta["midpoints"]["depth"] == "auto"
+
+
+def test_batched_gated_plan_matches_one_query_at_a_time(ws2d):
+    """The BLAS path for many queries and the compiled one-query kernel give the same answers."""
+    from pipeline.recall import load_model
+    from pipeline.sampling import sample_endpoints
+
+    ws2d.write_params(ws2d.params().env, train={"experts": 3, "max_epochs": 10})
+    ws2d.cli("run", "train", check=True)
+    model = load_model(ws2d.file(paths.MODEL_DIR))
+    assert model._use_gate
+    s, g, _ = sample_endpoints(model.env, 400, 3, 10)
+    out, verified, chosen = model.plan(s, g)  # >= 256 queries: the gated BLAS path
+    for i in range(0, 400, 7):
+        p, ok = model.plan_one(s[i], g[i])
+        assert ok == verified[i] and np.allclose(p, out[i], atol=1e-4)
+    assert np.array_equal(verified, ~collides(out.astype(float), model.env))
