@@ -1,4 +1,4 @@
-"""Recall (one query and batched) against OMPL RRT + smoothing on the same queries.
+"""Verified recall (one query and batched) against OMPL RRT + smoothing on the same queries.
 
     python bench/recall_vs_rrt.py [--model models/lmln] [--queries 200]
 
@@ -19,7 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from pipeline.dataset import sample_endpoints  # noqa: E402
+from pipeline.sampling import sample_endpoints  # noqa: E402
 from pipeline.env import parse_env  # noqa: E402
 from pipeline.evaluation import collides  # noqa: E402
 from pipeline.params import load_params  # noqa: E402
@@ -30,7 +30,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default="models/lmln")
     ap.add_argument("--queries", type=int, default=200)
-    ap.add_argument("--batch", type=int, default=1_000_000)
+    ap.add_argument("--batch", type=int, default=200_000)
     args = ap.parse_args()
     model = load_model(Path(args.model))
     env = parse_env(model.card["environment"])
