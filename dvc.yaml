@@ -14,8 +14,10 @@ stages:
       - pipeline/env.py
       - pipeline/errors.py
       - pipeline/geometry.py
+      - pipeline/inputs.py
       - pipeline/params.py
       - pipeline/paths.py
+      - pipeline/procs.py
       - pipeline/progress.py
       - pipeline/sampling.py
       - pipeline/seeds.py
@@ -37,12 +39,15 @@ stages:
       - pipeline/env.py
       - pipeline/errors.py
       - pipeline/feasibility.py
+      - pipeline/fingerprint.py
       - pipeline/geometry.py
       - pipeline/hashing.py
+      - pipeline/inputs.py
       - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
       - pipeline/planning.py
+      - pipeline/procs.py
       - pipeline/progress.py
       - pipeline/seeds.py
       - pipeline/stage_main.py
@@ -65,8 +70,10 @@ stages:
       - pipeline/env.py
       - pipeline/errors.py
       - pipeline/geometry.py
+      - pipeline/inputs.py
       - pipeline/params.py
       - pipeline/paths.py
+      - pipeline/procs.py
       - pipeline/progress.py
       - pipeline/stage_main.py
       - stages/__init__.py
@@ -86,10 +93,12 @@ stages:
       - pipeline/env.py
       - pipeline/errors.py
       - pipeline/geometry.py
+      - pipeline/inputs.py
       - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
       - pipeline/planning.py
+      - pipeline/procs.py
       - pipeline/progress.py
       - pipeline/seeds.py
       - pipeline/smoothing.py
@@ -116,8 +125,10 @@ stages:
       - pipeline/errors.py
       - pipeline/fastpath.py
       - pipeline/geometry.py
+      - pipeline/inputs.py
       - pipeline/params.py
       - pipeline/paths.py
+      - pipeline/procs.py
       - pipeline/progress.py
       - pipeline/routes.py
       - pipeline/stage_main.py
@@ -139,10 +150,13 @@ stages:
       - pipeline/fastpath.py
       - pipeline/geometry.py
       - pipeline/hashing.py
+      - pipeline/inputs.py
+      - pipeline/modelcard.py
       - pipeline/nets.py
       - pipeline/params.py
       - pipeline/paths.py
       - pipeline/plots.py
+      - pipeline/procs.py
       - pipeline/progress.py
       - pipeline/recall.py
       - pipeline/seeds.py
@@ -169,13 +183,16 @@ stages:
       - pipeline/evaluation.py
       - pipeline/fastpath.py
       - pipeline/geometry.py
+      - pipeline/inputs.py
       - pipeline/mcap_export.py
+      - pipeline/modelcard.py
       - pipeline/nets.py
       - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
       - pipeline/planning.py
       - pipeline/plots.py
+      - pipeline/procs.py
       - pipeline/progress.py
       - pipeline/recall.py
       - pipeline/repair.py

@@ -100,14 +100,14 @@ def write_json(target, obj) -> None:
 
 
 def read_json(path) -> dict:
+    from .inputs import load_json
+
     p = Path(path)
-    try:
-        return json.loads(p.read_text())
-    except FileNotFoundError:
+    if not p.exists():
         raise ArtifactError(f"{p}: not found; run the stage that makes it first "
-                            f"(`pipeline run all`)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ArtifactError(f"{p}: not valid JSON ({exc}); rerun the stage that makes it") from None
+                            f"(`pipeline run all`)")
+    return load_json(p, lambda problem: ArtifactError(f"{p}: {problem}; rerun the stage that "
+                                                      f"makes it"), max_bytes=64 << 20)
 
 
 # ---------------------------------------------------------------------------
@@ -329,3 +329,58 @@ def check_metadata(path, meta: dict, kind: str | None, env) -> None:
 
 def _first_line(exc) -> str:
     return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+# ---------------------------------------------------------------------------
+# atomic folders
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    return fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
+
+
+@contextlib.contextmanager
+def atomic_dir(target):
+    """Yield a fresh folder beside ``target``; it replaces ``target`` whole on success.
+
+    Readers see the old folder or the new one, never a mix (a full disk halfway
+    through a model leaves the previous model, card and weights together).
+    """
+    import shutil
+
+    target = Path(target)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would make the model private
+    except OSError as exc:
+        raise ArtifactError(f"{target}: cannot write here ({exc.strerror}); check the folder's "
+                            f"permissions and free space") from None
+    try:
+        yield tmp
+        if target.is_dir() and not target.is_symlink():
+            if not _exchange(tmp, target):
+                old = target.with_name(f".{target.name}.{os.getpid()}.old")
+                os.replace(target, old)
+                os.replace(tmp, target)
+                tmp = old
+        else:
+            if target.exists() or target.is_symlink():
+                target.unlink()
+            os.replace(tmp, target)
+    except OSError as exc:
+        raise ArtifactError(f"{target}: write failed ({exc.strerror or exc}); the previous version, "
+                            f"if any, is unchanged") from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

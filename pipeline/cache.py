@@ -25,10 +25,33 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 
-from .hashing import STATE_DIR, HashInfo, dir_manifest
+from .errors import ArtifactError
+from .hashing import STATE_DIR, HashInfo, dir_manifest, md5_bytes, md5_file
+
+_MD5 = re.compile(r"[0-9a-f]{32}(\.dir)?")
+
+
+def _safe_relpath(rel: str) -> bool:
+    p = Path(rel)
+    return bool(rel) and not p.is_absolute() and ".." not in p.parts and "\x00" not in rel
+
+
+class CorruptObject(ArtifactError):
+    """A cached object whose bytes no longer have the hash it is stored under."""
+
+
+def _copy_hashed(src: Path, dst: Path) -> str:
+    """Copy ``src`` to ``dst`` and return the MD5 of the bytes copied."""
+    h = hashlib.md5()
+    with open(src, "rb") as fi, open(dst, "wb") as fo:
+        for block in iter(lambda: fi.read(1 << 20), b""):
+            h.update(block)
+            fo.write(block)
+    return h.hexdigest()
 
 OWN_CACHE = f"{STATE_DIR}/cache"
 DVC_DIR = ".dvc"
@@ -94,27 +117,70 @@ class Cache:
 
     # -- objects ----------------------------------------------------------
     def object_path(self, md5: str) -> Path:
+        if not isinstance(md5, str) or not _MD5.fullmatch(md5):
+            raise ArtifactError(f"'{str(md5)[:40]}' is not an md5 hash; dvc.lock or the run-cache "
+                                f"is damaged: rerun `pipeline run all --force`")
         return self.base / md5[:2] / md5[2:]
 
     def has(self, info: HashInfo) -> bool:
         if not self.object_path(info.md5).is_file():
             return False
         if info.is_dir:
-            return all(self.object_path(e["md5"]).is_file() for e in self.manifest(info.md5))
+            try:
+                return all(self.object_path(e["md5"]).is_file() for e in self.manifest(info.md5))
+            except CorruptObject:
+                return False
         return True
 
+    def _bad(self, md5: str, what: str) -> CorruptObject:
+        """Remove a corrupt object and build the error that reports it."""
+        obj = self.object_path(md5)
+        obj.unlink(missing_ok=True)
+        try:
+            shown = obj.relative_to(self.root)
+        except ValueError:
+            shown = obj
+        return CorruptObject(f"{what}: the cached object {shown} is corrupt (its bytes no longer "
+                             f"have md5 {md5.removesuffix('.dir')}); it was removed, and the stage "
+                             f"that makes it will recompute it")
+
     def manifest(self, md5: str) -> list[dict]:
-        return json.loads(self.object_path(md5).read_text())
+        """A directory's file list, verified against its hash."""
+        data = self.read(md5, "a directory manifest")
+        try:
+            entries = json.loads(data)
+        except (ValueError, RecursionError):
+            entries = None
+        if not isinstance(entries, list) or not all(
+                isinstance(e, dict) and isinstance(e.get("md5"), str) and _MD5.fullmatch(e["md5"])
+                and isinstance(e.get("relpath"), str) and _safe_relpath(e["relpath"])
+                for e in entries):
+            raise self._bad(md5, "a directory manifest")
+        return entries
+
+    def read(self, md5: str, what: str = "a cached file") -> bytes:
+        """An object's bytes, verified against its hash (a bad object is removed and reported)."""
+        data = self.object_path(md5).read_bytes()
+        if md5_bytes(data) != md5.removesuffix(".dir"):
+            raise self._bad(md5, what)
+        return data
 
     def _put(self, md5: str, write) -> None:
-        """Store an object once: ``write(tmp)`` fills a temporary file, renamed into place."""
+        """Store an object once: ``write(tmp)`` fills a temporary file, renamed into place.
+
+        An object already there is kept only if its bytes still have its hash, so
+        `pipeline run --force` heals a corrupted cache.
+        """
         dst = self.object_path(md5)
-        if dst.is_file():
+        if dst.is_file() and md5_file(dst) == md5.removesuffix(".dir"):
             return
         dst.parent.mkdir(parents=True, exist_ok=True)
         tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-        write(tmp)
-        os.replace(tmp, dst)
+        try:
+            write(tmp)
+            os.replace(tmp, dst)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     def store(self, rel: str, info: HashInfo, entries: list[dict] | None = None) -> None:
         """Put the workspace's ``rel`` (hashed as ``info``) into the cache."""
@@ -127,33 +193,51 @@ class Cache:
         manifest = dir_manifest([{"md5": e["md5"], "relpath": e["relpath"]} for e in entries])
         self._put(info.md5, lambda tmp: tmp.write_bytes(manifest.encode()))
 
-    def read(self, md5: str) -> bytes:
-        return self.object_path(md5).read_bytes()
+    def verify(self, rel: str, info: HashInfo) -> None:
+        """Check every object of ``info`` against its hash; raise CorruptObject (after removing
+        the bad object) on the first that fails."""
+        if not info.is_dir:
+            if md5_file(self.object_path(info.md5)) != info.md5:
+                raise self._bad(info.md5, rel)
+            return
+        for e in self.manifest(info.md5):
+            if md5_file(self.object_path(e["md5"])) != e["md5"]:
+                raise self._bad(e["md5"], f"{rel}/{e['relpath']}")
 
     def restore(self, rel: str, info: HashInfo) -> None:
         """Make the workspace's ``rel`` the cached version ``info`` (atomically per file).
 
-        ``copyfile`` creates files with the umask's mode (cache objects may be
-        read-only: DVC protects them), as ``dvc checkout`` does.
+        Every byte is hashed as it is copied: a corrupt object never replaces the
+        workspace's file (CorruptObject, after removing the object).  Files get
+        the umask's mode (cache objects may be read-only: DVC protects them), as
+        ``dvc checkout`` does.
         """
         dst = self.root / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         if not info.is_dir:
             tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-            shutil.copyfile(self.object_path(info.md5), tmp)
-            os.replace(tmp, dst)
+            try:
+                if _copy_hashed(self.object_path(info.md5), tmp) != info.md5:
+                    raise self._bad(info.md5, rel)
+                os.replace(tmp, dst)
+            finally:
+                tmp.unlink(missing_ok=True)
             return
         staging = dst.with_name(f".{dst.name}.{os.getpid()}.restore")
         shutil.rmtree(staging, ignore_errors=True)
-        for e in self.manifest(info.md5):
-            f = staging / e["relpath"]
-            f.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(self.object_path(e["md5"]), f)
-        old = dst.with_name(f".{dst.name}.{os.getpid()}.old")
-        if dst.exists():
-            os.replace(dst, old)
-        os.replace(staging, dst)
-        shutil.rmtree(old, ignore_errors=True)
+        try:
+            for e in self.manifest(info.md5):
+                f = staging / e["relpath"]
+                f.parent.mkdir(parents=True, exist_ok=True)
+                if _copy_hashed(self.object_path(e["md5"]), f) != e["md5"]:
+                    raise self._bad(e["md5"], f"{rel}/{e['relpath']}")
+            old = dst.with_name(f".{dst.name}.{os.getpid()}.old")
+            if dst.exists():
+                os.replace(dst, old)
+            os.replace(staging, dst)
+            shutil.rmtree(old, ignore_errors=True)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
 
     # -- DVC's run-cache ----------------------------------------------------
     @staticmethod
@@ -200,8 +284,12 @@ class Cache:
                 continue
             try:
                 outs = yaml.safe_load(f.read_text())["outs"]
+                if not all(isinstance(o, dict) and isinstance(o.get("path"), str)
+                           and isinstance(o.get("md5"), str) and _MD5.fullmatch(o["md5"])
+                           for o in outs):
+                    continue  # a damaged record is a miss: the stage just runs
                 infos = [HashInfo(o["md5"], o.get("size", 0), o.get("nfiles")) for o in outs]
-            except (OSError, yaml.YAMLError, TypeError, KeyError):
+            except (OSError, ValueError, yaml.YAMLError, TypeError, KeyError, RecursionError):
                 continue
             if sorted(o["path"] for o in outs) == sorted(out_paths) and all(map(self.has, infos)):
                 return outs

@@ -8,30 +8,52 @@ Errors are :class:`~pipeline.errors.PipelineError` subclasses, printed as one
 from __future__ import annotations
 
 import json
-import signal
+import os
 import sys
 import traceback
 from pathlib import Path
 
 import click
 
-from .errors import InputError, PipelineError
+from .errors import InputError, PipelineError, interrupt_exit_code
+
+
+def _exit(code: int) -> None:
+    """Flush and leave at once, skipping the interpreter's teardown.
+
+    pyarrow's thread pools can abort the process while it tears down
+    ("terminate called without an active exception", exit 134, about 1 run in
+    50 of `pipeline diff`: apache/arrow#34314), after the command has already
+    succeeded.  Every result is written and flushed by then, so skipping the
+    teardown loses nothing and keeps the documented exit code.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 class _Group(click.Group):
     def invoke(self, ctx):
         verbose = "-v" in sys.argv[1:] or "--verbose" in sys.argv[1:]
         try:
-            return super().invoke(ctx)
+            super().invoke(ctx)
         except PipelineError as exc:
             if verbose:
                 traceback.print_exc()
             click.echo(f"error: {exc}", err=True)
-            sys.exit(exc.exit_code)
-        except KeyboardInterrupt:
+            _exit(exc.exit_code)
+        except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM or SIGHUP (after the stage stopped)
             click.echo("interrupted: stopped; finished stages keep their outputs, the interrupted "
                        "stage's outputs were not replaced", err=True)
-            sys.exit(128 + signal.SIGINT)
+            _exit(interrupt_exit_code(exc))
+        except click.exceptions.Exit as exc:
+            _exit(exc.exit_code)
+        except click.ClickException:
+            raise  # usage errors: click prints them and exits 2
+        _exit(0)
 
 
 def _quiet_env() -> None:
@@ -245,9 +267,12 @@ def import_(file):
     from .imports import import_dataset
     from .params import load_params
 
+    from .runner import workspace_lock
+
     d = dagmod.load_dag(Path("."))
     env = load_env(load_params().env)
-    click.echo(import_dataset(d, Path(file), env))
+    with workspace_lock(Path(".")):  # no `pipeline run` may write the stage's output meanwhile
+        click.echo(import_dataset(d, Path(file), env))
 
 
 @main.command()

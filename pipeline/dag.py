@@ -12,9 +12,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
-from .errors import DagError, InputError
+from .errors import DagError, InputError, ParamsError
+from .inputs import load_yaml, short
 
 DVC_FILE = "dvc.yaml"
 PARAMS_FILE = "params.yaml"
@@ -96,36 +95,74 @@ def interpolate(value, doc: dict, where: str):
     return value
 
 
+# Files an output may never be: the pipeline's own definition and state.
+RESERVED = ("dvc.yaml", "dvc.lock", PARAMS_FILE, ".pipeline", ".dvc", ".git")
+
+
 def _paths(entries, where: str) -> tuple[list[str], list[str]]:
     """Entries of deps/outs: plain strings or ``{path: {flags}}``; returns (paths, uncached)."""
+    if entries is None:
+        return [], []
+    if not isinstance(entries, list):
+        raise DagError(f"{where}: expected a list of paths, got {short(entries)}")
     out, uncached = [], []
-    for e in entries or []:
+    for e in entries:
+        path = e if isinstance(e, str) else next(iter(e), None) if isinstance(e, dict) else None
+        if isinstance(path, str) and ("\x00" in path or not path.strip()):
+            raise DagError(f"{where}: {short(path)} is not a usable path")
         if isinstance(e, str):
             out.append(_norm(e))
-        elif isinstance(e, dict) and len(e) == 1:
+        elif isinstance(e, dict) and len(e) == 1 and isinstance(next(iter(e)), str):
             (path, flags), = e.items()
             flags = flags or {}
             if not isinstance(flags, dict) or set(flags) - OUT_FLAGS:
-                raise DagError(f"{where}: unknown flags {sorted(set(flags) - OUT_FLAGS)} for {path}")
+                bad = sorted(set(flags) - OUT_FLAGS) if isinstance(flags, dict) else short(flags)
+                raise DagError(f"{where}: unknown flags {bad} for {path}")
             out.append(_norm(path))
             if flags.get("cache") is False:
                 uncached.append(_norm(path))
         else:
-            raise DagError(f"{where}: expected a path or '{{path: {{flags}}}}', got {e!r}")
+            raise DagError(f"{where}: expected a path or '{{path: {{flags}}}}', got {short(e)}")
     return out, uncached
 
 
+def _check_out_path(path: str, where: str) -> None:
+    """An output must lie inside the workspace and must not be the pipeline's own files.
+
+    DVC refuses outputs outside the repository; a stage writing dvc.lock,
+    params.yaml or ``.pipeline/`` would destroy the record of what was run.
+    """
+    p = Path(path)
+    if p.is_absolute() or ".." in p.parts or path in (".", ""):
+        raise DagError(f"{where}: output '{path}' is outside the workspace; outputs must be paths "
+                       f"inside it, such as data/x.parquet")
+    if p.parts[0] in RESERVED:
+        raise DagError(f"{where}: output '{path}' is the pipeline's own {p.parts[0]}; choose "
+                       f"another path")
+
+
 def _param_keys(entries, params_doc, where: str) -> list[str]:
+    if entries is None:
+        return []
+    if not isinstance(entries, list):
+        raise DagError(f"{where}: 'params' must be a list of keys of {PARAMS_FILE}, got "
+                       f"{short(entries)}")
     keys = []
-    for e in entries or []:
+    for e in entries:
         if isinstance(e, str):
             names = [e]
         elif isinstance(e, dict):  # {other_params.yaml: [keys]} — only params.yaml is supported
+            if len(e) != 1:
+                raise DagError(f"{where}: a params entry that names a file must have one key (the "
+                               f"file), got {short(e)}")
             (fname, names), = e.items()
             if fname != PARAMS_FILE:
                 raise DagError(f"{where}: params from '{fname}' are not supported; use {PARAMS_FILE}")
+            if not isinstance(names, list) or not all(isinstance(k, str) for k in names):
+                raise DagError(f"{where}: params of {PARAMS_FILE} must be a list of keys, got "
+                               f"{short(names)}")
         else:
-            raise DagError(f"{where}: expected a params key, got {e!r}")
+            raise DagError(f"{where}: expected a params key, got {short(e)}")
         for k in names:
             try:
                 lookup(params_doc, k)
@@ -146,6 +183,8 @@ def parse_dag(doc, params_doc: dict, root: Path, source: str = DVC_FILE) -> Dag:
     producers: dict[str, str] = {}
     for name, body in doc["stages"].items():
         where = f"{source}: stage '{name}'"
+        if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", name):
+            raise DagError(f"{source}: stage name {short(name)}: use letters, digits, '_', '-', '.'")
         if not isinstance(body, dict):
             raise DagError(f"{where}: expected a mapping with 'cmd', 'deps', 'outs', ...")
         unknown = set(body) - STAGE_KEYS
@@ -164,6 +203,7 @@ def parse_dag(doc, params_doc: dict, root: Path, source: str = DVC_FILE) -> Dag:
             outs += o
             uncached += u
         for o in outs:
+            _check_out_path(o, where)
             if o in producers:
                 raise DagError(f"{where}: output '{o}' is also an output of stage '{producers[o]}'; "
                                f"each artefact must have one producer")
@@ -205,18 +245,17 @@ def _check_acyclic(dag: Dag) -> None:
 
 def load_dag(root: Path = Path(".")) -> Dag:
     root = Path(root)
-    params_doc = _load_yaml(root / PARAMS_FILE)
-    return parse_dag(_load_yaml(root / DVC_FILE), params_doc, root)
+    params_doc = _load_yaml(root / PARAMS_FILE, ParamsError)
+    if not isinstance(params_doc, dict):
+        raise ParamsError(f"{root / PARAMS_FILE}: expected a YAML mapping at the top level")
+    return parse_dag(_load_yaml(root / DVC_FILE, DagError), params_doc, root)
 
 
-def _load_yaml(path: Path):
+def _load_yaml(path: Path, error):
     if not path.is_file():
-        raise DagError(f"{path}: not found; run from the project root (where dvc.yaml and "
-                       f"params.yaml live)")
-    try:
-        return yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise DagError(f"{path}: malformed YAML: {str(exc).splitlines()[0]}") from None
+        raise error(f"{path}: not found; run from the project root (where dvc.yaml and "
+                    f"params.yaml live)")
+    return load_yaml(path, lambda problem: error(f"{path}: {problem}")) or {}
 
 
 def topo_order(dag: Dag) -> list[str]:

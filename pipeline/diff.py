@@ -19,13 +19,12 @@ import json
 import subprocess
 from pathlib import Path
 
-import yaml
-
-from .cache import Cache
+from .cache import Cache, CorruptObject
 from .dag import PARAMS_FILE, Dag, topo_order
 from .errors import ArtifactError, PipelineError
 from .hashing import Hasher
-from .lockfile import current_entry
+from .inputs import load_yaml, parse_yaml
+from .lockfile import _damaged, current_entry, parse_lock
 from .runner import HISTORY
 
 
@@ -73,15 +72,19 @@ def resolve(spec: str, dag: Dag) -> Version:
         except (ValueError, IndexError):
             raise PipelineError(f"no recorded run '{spec}': {len(runs)} runs are recorded; use "
                                 f"run:1..run:{len(runs)} or run:-1 (the latest)") from None
-        doc = yaml.safe_load(path.read_text())
-        return Version(spec, doc.get("stages") or {})
+        return Version(spec, parse_lock(load_yaml(path, lambda pr: _damaged(path, pr)), path))
     try:
-        text = subprocess.run(["git", "show", f"{spec}:dvc.lock"], cwd=root, capture_output=True,
-                              text=True, check=True).stdout
+        data = subprocess.run(["git", "show", f"{spec}:dvc.lock"], cwd=root, capture_output=True,
+                              check=True).stdout
     except (subprocess.CalledProcessError, FileNotFoundError):
         raise PipelineError(f"'{spec}' is neither 'workspace', 'run:N', nor a git revision with a "
                             f"committed dvc.lock") from None
-    return Version(spec, (yaml.safe_load(text) or {}).get("stages") or {})
+    where = f"{spec}:dvc.lock"
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise _damaged(where, "not UTF-8 text") from None
+    return Version(spec, parse_lock(parse_yaml(text, lambda pr: _damaged(where, pr)), where))
 
 
 def default_pair(dag: Dag) -> tuple[str, str]:
@@ -100,7 +103,7 @@ def default_pair(dag: Dag) -> tuple[str, str]:
 def _open_version_file(cache: Cache, root: Path, entry: dict, label: str) -> bytes:
     obj = cache.object_path(entry["md5"])
     if obj.is_file():
-        return obj.read_bytes()
+        return cache.read(entry["md5"], f"{entry['path']} of {label}")  # verified: never garbage
     if label == "workspace":
         return (root / entry["path"]).read_bytes()
     raise ArtifactError(f"{entry['path']} of {label} (md5 {entry['md5']}) is not in the cache "
@@ -138,9 +141,11 @@ def diff_data(dag: Dag, a: str, b: str) -> dict:
                 new = _open_version_file(cache, root, ob[path], vb.label)
                 rec["details"] = data_diff(old, new).splitlines()
             elif path.endswith(".json") and path.startswith("metrics"):
-                old = json.loads(_open_version_file(cache, root, oa[path], va.label))
-                new = json.loads(_open_version_file(cache, root, ob[path], vb.label))
+                old = _json(_open_version_file(cache, root, oa[path], va.label), path, va.label)
+                new = _json(_open_version_file(cache, root, ob[path], vb.label), path, vb.label)
                 rec["metrics"] = metrics_changes(old, new)
+        except CorruptObject:
+            raise  # a diff of damaged bytes would print garbage: refuse, the object is removed
         except ArtifactError as exc:
             rec["error"] = str(exc)
     return {"a": va.label, "b": vb.label, "params": params, "artefacts": arts}
@@ -162,6 +167,16 @@ def diff_versions(dag: Dag, a: str, b: str) -> str:
         if "error" in rec:
             lines.append(f"        (no data diff: {rec['error']})")
     return "\n".join(lines)
+
+
+def _json(data: bytes, path: str, label: str) -> dict:
+    try:
+        doc = json.loads(data)
+    except (ValueError, RecursionError):
+        doc = None
+    if not isinstance(doc, dict):
+        raise ArtifactError(f"{path} of {label} is not a JSON object")
+    return doc
 
 
 def _number(v) -> bool:
@@ -254,7 +269,10 @@ def data_diff(old, new) -> str:
     if la is not None and lb is not None and len(la) and len(lb):
         out.append("path length: mean {:.4f} -> {:.4f}, median {:.4f} -> {:.4f}, std {:.4f} -> {:.4f}"
                    .format(la.mean(), lb.mean(), np.median(la), np.median(lb), la.std(), lb.std()))
-    if "target" in fa and "target" in fb and "network" in fa:
+    da, db = _dimension(ta), _dimension(tb)
+    if da != db:
+        out.append(f"dimension: {da} -> {db}; points are not compared across dimensions")
+    elif "target" in fa and "target" in fb and "network" in fa and "network" in fb:
         ya, yb = column_points(ta, "target"), column_points(tb, "target")
         na, nb = ta.column("network").to_numpy(), tb.column("network").to_numpy()
         for k in sorted(set(na.tolist()) & set(nb.tolist())):
@@ -263,6 +281,19 @@ def data_diff(old, new) -> str:
             out.append(f"N{k} midpoints: mean {np.round(ca, 4).tolist()} -> {np.round(cb, 4).tolist()}"
                        f" (moved {np.linalg.norm(cb - ca):.4f}), spread {sa:.4f} -> {sb:.4f}")
     return "\n".join(out)
+
+
+def _dimension(table) -> int | None:
+    """The dimension of the first point or path column, or None if there is none."""
+    import pyarrow as pa
+
+    for f in table.schema:
+        t = f.type
+        if pa.types.is_list(t) or pa.types.is_large_list(t):
+            t = t.value_type
+        if pa.types.is_fixed_size_list(t):
+            return t.list_size
+    return None
 
 
 def _ids(ids) -> str:

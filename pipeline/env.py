@@ -27,12 +27,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from .errors import EnvironmentFileError
+from .inputs import load_yaml, short
 from .geometry import Box, Sphere, Obstacle
 
 MAX_ENV_BYTES = 1 << 20  # an environment file is a few hundred bytes; refuse huge ones
+MAX_COORD = 1e9  # |coordinate|, radius, inflation: squared distances stay far from overflow
 NAME_RE = re.compile(r"^[a-z0-9_-]+$")
 TOP_KEYS = {"name", "dimension", "bounds", "start_region", "goal_region", "inflation", "obstacles"}
 REQUIRED_KEYS = TOP_KEYS - {"inflation", "obstacles"}
@@ -115,25 +116,6 @@ class Environment:
 # loading and validation
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """SafeLoader that refuses duplicate mapping keys instead of keeping the last."""
-
-
-def _construct_mapping(loader, node, deep=False):
-    seen = set()
-    for key_node, _ in node.value:
-        key = loader.construct_object(key_node, deep=deep)
-        if key in seen:
-            raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key '{key}'", key_node.start_mark
-            )
-        seen.add(key)
-    return yaml.SafeLoader.construct_mapping(loader, node, deep)
-
-
-_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
-
-
 class _Checker:
     """Collects the context (file path) for error messages."""
 
@@ -145,10 +127,13 @@ class _Checker:
 
     def number(self, value, key, *, positive=False, nonneg=False) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            self.fail(key, f"expected a number, got {value!r}")
+            self.fail(key, f"expected a number, got {short(value)}")
         v = float(value)
         if not math.isfinite(v):
-            self.fail(key, f"expected a finite number, got {value!r}")
+            self.fail(key, f"expected a finite number, got {short(value)}")
+        if abs(v) > MAX_COORD:
+            self.fail(key, f"{v:g} is out of range: coordinates and sizes must lie within "
+                           f"+-{MAX_COORD:g}; rescale the environment")
         if positive and v <= 0:
             self.fail(key, f"must be > 0, got {v}")
         if nonneg and v < 0:
@@ -157,14 +142,14 @@ class _Checker:
 
     def vector(self, value, key, dim) -> tuple[float, ...]:
         if not isinstance(value, (list, tuple)):
-            self.fail(key, f"expected a list of {dim} numbers, got {value!r}")
+            self.fail(key, f"expected a list of {dim} numbers, got {short(value)}")
         if len(value) != dim:
             self.fail(key, f"expected {dim} numbers (dimension is {dim}), got {len(value)}")
         return tuple(self.number(v, f"{key}[{i}]") for i, v in enumerate(value))
 
     def mapping(self, value, key, allowed, required=None) -> dict:
         if not isinstance(value, dict):
-            self.fail(key, f"expected a mapping with keys {sorted(allowed)}, got {value!r}")
+            self.fail(key, f"expected a mapping with keys {sorted(allowed)}, got {short(value)}")
         unknown = set(map(str, value)) - set(allowed)
         if unknown:
             self.fail(
@@ -194,10 +179,10 @@ def parse_env(doc, path="<environment>") -> Environment:
     c.mapping(doc, "", TOP_KEYS, REQUIRED_KEYS)
     name = doc["name"]
     if not isinstance(name, str) or not NAME_RE.match(name):
-        c.fail("name", f"expected a name of lowercase letters, digits, '_' or '-', got {name!r}")
+        c.fail("name", f"expected a name of lowercase letters, digits, '_' or '-', got {short(name)}")
     dim = doc["dimension"]
     if isinstance(dim, bool) or not isinstance(dim, int) or dim < 2:
-        c.fail("dimension", f"expected an integer >= 2, got {dim!r}")
+        c.fail("dimension", f"expected an integer >= 2, got {short(dim)}")
     bounds = c.region(doc["bounds"], "bounds", dim)
     for i, (lo, hi) in enumerate(zip(bounds.low, bounds.high)):
         if not hi > lo:
@@ -215,7 +200,7 @@ def parse_env(doc, path="<environment>") -> Environment:
     if raw_obs is None:
         raw_obs = []
     if not isinstance(raw_obs, list):
-        c.fail("obstacles", f"expected a list of obstacles, got {raw_obs!r}")
+        c.fail("obstacles", f"expected a list of obstacles, got {short(raw_obs)}")
     obstacles = []
     for i, item in enumerate(raw_obs):
         key = f"obstacles[{i}]"
@@ -257,24 +242,14 @@ def load_env(path) -> Environment:
     if not p.is_file():
         raise EnvironmentFileError(p, None, "file not found; 'env:' in params.yaml must name an "
                                             "environment file such as data/envs/paper2d.yaml")
-    size = p.stat().st_size
-    if size > MAX_ENV_BYTES:
-        raise EnvironmentFileError(p, None, f"file is {size} bytes; an environment file must be "
-                                            f"under {MAX_ENV_BYTES} bytes")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise EnvironmentFileError(p, None, "not a text file; expected YAML") from None
-    try:
-        doc = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - SafeLoader subclass
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise EnvironmentFileError(p, None, f"malformed YAML{where}: {problem}") from None
+    doc = load_yaml(p, lambda problem: EnvironmentFileError(p, None, problem), MAX_ENV_BYTES)
     return parse_env(doc, p)
 
 
 def env_from_json(text: str) -> Environment:
     """Rebuild an environment from its canonical JSON (as stored in artefacts)."""
-    return parse_env(json.loads(text), "<artefact metadata>")
+    try:
+        doc = json.loads(text)
+    except (TypeError, ValueError) as exc:
+        raise EnvironmentFileError("<artefact metadata>", None, f"not valid JSON ({exc})") from None
+    return parse_env(doc, "<artefact metadata>")

@@ -78,3 +78,18 @@ class WorkerCrashed(PipelineError):
     """A worker process died (a crash inside OMPL, a kill, or lost memory)."""
 
     exit_code = 10
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, unwound like Ctrl-C; the exit code is 128 + the signal number."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def interrupt_exit_code(exc: BaseException) -> int:
+    """130 for Ctrl-C, 143 for SIGTERM, 129 for SIGHUP."""
+    import signal
+
+    return 128 + int(getattr(exc, "signum", signal.SIGINT))

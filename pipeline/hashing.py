@@ -16,11 +16,38 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 STATE_DIR = ".pipeline"
 HASH_CACHE = ".pipeline/hashes.json"
+RACY_NS = 100_000_000  # a file changed in the last 0.1 s (timestamp granularity) is rehashed next time
+
+
+def check_state_dir(root: Path) -> None:
+    """``.pipeline`` must be a folder (or absent): say so plainly when it is not."""
+    p = Path(root) / STATE_DIR
+    if p.exists() and not p.is_dir():
+        from .errors import ArtifactError
+
+        raise ArtifactError(f"{p}: is a file, but it must be the pipeline's state folder; move "
+                            f"it away (the next run recreates the folder)")
+
+
+def _load_hash_cache(path: Path) -> dict:
+    """The hash cache, or an empty one if it is missing or damaged: it is only a cache."""
+    try:
+        if path.stat().st_size > 256 << 20:
+            return {}
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError):
+        return {}
+    if not isinstance(doc, dict):
+        return {}
+    return {k: v for k, v in doc.items()
+            if isinstance(v, list) and len(v) == 5 and isinstance(v[3], str)
+            and all(isinstance(x, int) and not isinstance(x, bool) for x in v[:3] + v[4:])}
 
 
 @dataclass(frozen=True)
@@ -63,10 +90,7 @@ class Hasher:
     def __init__(self, root: Path):
         self.root = Path(root)
         self._path = self.root / HASH_CACHE
-        try:
-            self._cache = json.loads(self._path.read_text())
-        except (OSError, ValueError):
-            self._cache = {}
+        self._cache = _load_hash_cache(self._path)
         self._dirty = False
         self.computed = 0  # how many files were actually read (tests and benchmarks look)
 
@@ -74,17 +98,25 @@ class Hasher:
         p = self.root / rel
         try:
             st = p.stat()
+            key = str(Path(rel))
+            stamp = [st.st_ino, st.st_mtime_ns, st.st_size, st.st_ctime_ns]
+            hit = self._cache.get(key)
+            if hit and hit[:3] + hit[4:5] == stamp:
+                return HashInfo(hit[3], st.st_size)
+            md5 = md5_file(p)
         except FileNotFoundError:
             return None
-        key = str(Path(rel))
-        stamp = [st.st_ino, st.st_mtime_ns, st.st_size]
-        hit = self._cache.get(key)
-        if hit and hit[:3] == stamp:
-            return HashInfo(hit[3], st.st_size)
-        md5 = md5_file(p)
+        except OSError as exc:  # a symlink loop, a folder without read permission, ...
+            from .errors import ArtifactError
+
+            raise ArtifactError(f"{rel}: cannot be read ({exc.strerror or exc}); fix or remove it "
+                                f"(a symbolic link that points to itself?)") from None
         self.computed += 1
-        self._cache[key] = stamp + [md5]
-        self._dirty = True
+        # An entry is trusted only for a file last changed well before it was hashed: a file
+        # rewritten within the file system's timestamp granularity keeps its mtime ("racy git").
+        if time.time_ns() - max(st.st_mtime_ns, st.st_ctime_ns) > RACY_NS:
+            self._cache[key] = [st.st_ino, st.st_mtime_ns, st.st_size, md5, st.st_ctime_ns]
+            self._dirty = True
         return HashInfo(md5, st.st_size)
 
     def entries(self, rel: str) -> list[dict]:

@@ -23,10 +23,15 @@ IMPORTS = f"{STATE_DIR}/imports.json"
 
 
 def read_imports(root: Path) -> dict:
+    """The import records; a damaged file counts as no imports (the stages then just run)."""
     try:
-        return json.loads((Path(root) / IMPORTS).read_text())
-    except (OSError, ValueError):
+        doc = json.loads((Path(root) / IMPORTS).read_text())
+    except (OSError, ValueError, RecursionError):
         return {}
+    if not isinstance(doc, dict):
+        return {}
+    return {k: v for k, v in doc.items() if isinstance(v, dict) and isinstance(v.get("path"), str)
+            and isinstance(v.get("md5"), str)}
 
 
 def write_imports(root: Path, doc: dict) -> None:
@@ -113,6 +118,7 @@ def drop_imports(root: Path, stages) -> list[str]:
 
 def import_dataset(dag: Dag, src: Path, env) -> str:
     from . import artifacts as art
+    from .validate import validate
 
     src = Path(src)
     meta = art.read_metadata(src)
@@ -120,11 +126,17 @@ def import_dataset(dag: Dag, src: Path, env) -> str:
     stage = meta.get("stage")
     if stage not in dag.stages:
         raise ArtifactError(f"{src}: made by stage '{stage}', which this pipeline does not have")
-    parquet_outs = [o for o in dag.stages[stage].outs if o.endswith(".parquet")]
-    if len(parquet_outs) != 1:
-        raise ArtifactError(f"{src}: stage '{stage}' has no single Parquet output to replace")
-    art.read_table(src, meta.get("kind"), env)  # the whole file must read, not just its footer
-    target = parquet_outs[0]
+    st = dag.stages[stage]
+    cached = [o for o in st.outs if o not in st.uncached]  # uncached outs are side reports
+    if len(cached) != 1 or not cached[0].endswith(".parquet"):
+        raise ArtifactError(f"{src}: is one of the outputs of stage '{stage}' ({', '.join(cached)}), "
+                            f"not its whole output; importing it would leave the others stale or "
+                            f"missing while `pipeline status` says up to date. Import the datasets "
+                            f"of the dataset stages (endpoints, paths, midpoints)")
+    table, _ = art.read_table(src, meta.get("kind"), env)  # the whole file must read
+    validate(src, table, meta.get("kind"), env.dimension, meta)  # what the stage's writer ensures
+    del table
+    target = cached[0]
     with art.atomic_path(Path(dag.root) / target) as tmp:
         shutil.copyfile(src, tmp)
     hasher = Hasher(Path(dag.root))

@@ -25,6 +25,7 @@ import yaml
 from .dag import PARAMS_FILE, Dag, Stage, lookup
 from .errors import DagError
 from .hashing import HashInfo, Hasher
+from .inputs import load_yaml, short
 
 LOCK_FILE = "dvc.lock"
 SCHEMA = "2.0"
@@ -32,17 +33,46 @@ SCHEMA = "2.0"
 
 def read_lock(root: Path) -> dict:
     p = Path(root) / LOCK_FILE
-    if not p.is_file():
+    if not p.exists():
         return {}
-    try:
-        doc = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise DagError(f"{p}: malformed YAML ({str(exc).splitlines()[0]}); delete it and rerun "
-                       f"`pipeline run all --force` to rebuild it") from None
-    if doc.get("schema") != SCHEMA or not isinstance(doc.get("stages", {}), dict):
-        raise DagError(f"{p}: not a DVC 3 lock file (schema {doc.get('schema')!r}); delete it and "
-                       f"rerun `pipeline run all`")
-    return doc.get("stages") or {}
+    return parse_lock(load_yaml(p, lambda problem: _damaged(p, problem)), p)
+
+
+def _damaged(p, problem: str) -> DagError:
+    return DagError(f"{p}: {problem}; delete it and rerun `pipeline run all` to rebuild it")
+
+
+def parse_lock(doc, p) -> dict:
+    """The stages of a parsed lock file, after checking every entry has DVC 3's shape."""
+    doc = doc or {}
+    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
+        schema = doc.get("schema") if isinstance(doc, dict) else None
+        raise _damaged(p, f"not a DVC 3 lock file (schema {short(schema)})")
+    stages = doc.get("stages") or {}
+    if not isinstance(stages, dict):
+        raise _damaged(p, f"'stages' must be a mapping, got {short(stages)}")
+    for name, entry in stages.items():
+        where = f"stage '{name}'"
+        if not isinstance(entry, dict):
+            raise _damaged(p, f"{where}: expected a mapping with cmd, deps, params, outs, got "
+                              f"{short(entry)}")
+        if not isinstance(entry.get("cmd", ""), str):
+            raise _damaged(p, f"{where}: 'cmd' must be a string")
+        if not isinstance(entry.get("params") or {}, dict):
+            raise _damaged(p, f"{where}: 'params' must be a mapping")
+        for key in ("deps", "outs"):
+            items = entry.get(key) or []
+            if not isinstance(items, list):
+                raise _damaged(p, f"{where}: '{key}' must be a list, got {short(items)}")
+            for i, item in enumerate(items):
+                if not isinstance(item, dict) or not isinstance(item.get("path"), str):
+                    raise _damaged(p, f"{where}: {key}[{i}] must be a mapping with a 'path'")
+                if "md5" in item and not isinstance(item["md5"], str):
+                    raise _damaged(p, f"{where}: {key}[{i}].md5 must be a string")
+                if not isinstance(item.get("size", 0), int) or not isinstance(
+                        item.get("nfiles", 0), int):
+                    raise _damaged(p, f"{where}: {key}[{i}]: size and nfiles must be integers")
+    return stages
 
 
 def dvc_yaml_text(doc) -> str:

@@ -20,12 +20,20 @@ from __future__ import annotations
 
 import os
 import pickle
+import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
-from .errors import PipelineError, WorkerCrashed, describe_exit
+from .errors import Interrupted, PipelineError, WorkerCrashed, describe_exit
 from .progress import progress
+
+# Worker processes this process started and has not reaped, and the flag that stops new ones:
+# on an interrupt (Ctrl-C, SIGTERM, the runner's death) they are killed at once instead of
+# finishing their chunks, so the stage can exit and release the workspace.
+_LIVE: dict[int, object] = {}
+_STOP = threading.Event()
 
 
 def _project_root() -> str:
@@ -46,9 +54,35 @@ def _fork_context():
     return _FORK_CTX
 
 
+def _start_fork_server() -> None:
+    """Start the fork server from the calling (main) thread.
+
+    The server dies with the thread that started it (parent-death signal), so it
+    must not be started by a pool thread that ends with the stage's first batch.
+    """
+    from multiprocessing import forkserver
+
+    _fork_context()
+    forkserver.ensure_running()
+
+
+def stop_workers() -> None:
+    """Kill every worker process this process still runs, and start no new one."""
+    _STOP.set()
+    for pid in list(_LIVE):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
 def _child(job, conn) -> None:
+    from . import worker_preload
+    from .procs import die_with_parent
     from .worker import run_job
 
+    server = getattr(worker_preload, "SERVER_PID", None)
+    die_with_parent(signal.SIGKILL, server if server != os.getpid() else None)  # dies with the server
     try:
         conn.send(("ok", run_job(job)))
     except BaseException as exc:  # report, then exit non-zero
@@ -60,10 +94,13 @@ def _child(job, conn) -> None:
 
 def run_forked(job: dict, timeout: float | None = None):
     """Run one job in a process forked from the preloaded fork server."""
+    if _STOP.is_set():
+        raise Interrupted(signal.SIGTERM)
     ctx = _fork_context()
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(job, send), daemon=True)
     proc.start()
+    _LIVE[proc.pid] = proc
     send.close()
     try:
         if not recv.poll(timeout):
@@ -73,9 +110,15 @@ def run_forked(job: dict, timeout: float | None = None):
         kind, payload = recv.recv()
     except EOFError:
         kind, payload = "died", None
+    except BaseException:  # an interrupt in this thread: the worker must not outlive it
+        proc.kill()
+        raise
     finally:
         recv.close()
-    proc.join()
+        proc.join()
+        _LIVE.pop(proc.pid, None)
+    if _STOP.is_set():
+        raise Interrupted(signal.SIGTERM)
     if kind == "ok":
         return payload
     if kind == "error":
@@ -93,7 +136,7 @@ def run_with_retry(job: dict, timeout: float | None = None, retries: int = 1, sp
         try:
             return run_in_subprocess(job, timeout) if spawn else run_forked(job, timeout)
         except WorkerCrashed as exc:
-            if attempt == retries:
+            if attempt == retries or _STOP.is_set():
                 raise
             print(f"  warning: {exc}; retrying the chunk", file=sys.stderr, flush=True)
 
@@ -103,6 +146,7 @@ def run_in_subprocess(job: dict, timeout: float | None = None):
     env = dict(os.environ)
     env["PYTHONPATH"] = _project_root() + os.pathsep + env.get("PYTHONPATH", "")
     env.setdefault("OMP_NUM_THREADS", "1")
+    env["PIPELINE_WORKER_PARENT"] = str(os.getpid())  # the worker dies with this process
     try:
         proc = subprocess.run([sys.executable, "-m", "pipeline.worker"], input=pickle.dumps(job),
                               capture_output=True, timeout=timeout, env=env)
@@ -138,8 +182,11 @@ def run_chunks(jobs, resources, desc: str, unit_counts=None, timeout=None, total
         jobs = [dict(j, units=n) for j, n in zip(jobs, unit_counts)]
     if total is None:
         total = sum(j.get("units", 1) for j in jobs)
-    bar = progress(total=total, desc=desc)
+    _STOP.clear()
     workers = n_workers(resources.n_jobs)
+    if resources.backend in ("local", "sequential"):
+        _start_fork_server()
+    bar = progress(total=total, desc=desc)
     try:
         if resources.backend == "sequential" or (workers == 1 and resources.backend == "local"):
             for job in jobs:
@@ -167,6 +214,9 @@ def run_chunks(jobs, resources, desc: str, unit_counts=None, timeout=None, total
             for result in par(feed()):
                 bar.update(pending.pop(0))
                 yield result
+    except BaseException:
+        stop_workers()  # an interrupt or a failed chunk: the other chunks' workers end too
+        raise
     finally:
         bar.close()
 
@@ -206,6 +256,9 @@ def _run_threads(jobs, workers: int, timeout, bar):
                 result = fut.result()
                 bar.update(n)
                 yield result
+        except BaseException:
+            stop_workers()  # before the pool's exit waits for the running chunks
+            raise
         finally:
             for fut, _ in window:
                 fut.cancel()

@@ -14,9 +14,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from .errors import ParamsError
+from .inputs import load_yaml, short
 
 PLANNERS = ("RRT", "RRTConnect", "RRTstar")
 SMOOTH_STEPS = ("reduce_vertices", "partial_shortcut", "rope_shortcut", "collapse_close_vertices",
@@ -34,7 +33,7 @@ def spec(default, *, kind, lo=None, hi=None, choices=None, doc=""):
 
 @dataclass(frozen=True)
 class SampleParams:
-    n_pairs: int = spec(1100, kind=int, lo=1, doc="start/goal pairs to draw (paper: 1100)")
+    n_pairs: int = spec(1100, kind=int, lo=1, hi=10**12, doc="start/goal pairs to draw (paper: 1100)")
     max_redraws: int = spec(100, kind=int, lo=0, doc="redraws of an endpoint inside an obstacle")
 
 
@@ -43,7 +42,8 @@ class PlanParams:
     planner: str = spec("RRT", kind=str, choices=PLANNERS)
     restarts: int = spec(8, kind=int, lo=1, hi=1000, doc="independent solves per pair")
     max_checks: int = spec(20000, kind=int, lo=10, doc="deterministic budget: motion checks per solve")
-    time_limit: float = spec(10.0, kind=float, lo=0.01, doc="wall-clock safety net per solve (s)")
+    time_limit: float = spec(10.0, kind=float, lo=0.01, hi=86400.0,
+                              doc="wall-clock safety net per solve (s)")
     range: float = spec(0.0, kind=float, lo=0.0, doc="RRT step; 0 lets OMPL choose")
     goal_bias: float = spec(0.05, kind=float, lo=0.0, hi=1.0)
     chunk_size: int = spec(32, kind=int, lo=1, doc="pairs per worker process (fixes the RNG streams)")
@@ -100,7 +100,7 @@ class TrainParams:
 class EvaluateParams:
     planner: str = spec("RRT", kind=str, choices=PLANNERS)
     max_checks: int = spec(20000, kind=int, lo=10)
-    time_limit: float = spec(10.0, kind=float, lo=0.01)
+    time_limit: float = spec(10.0, kind=float, lo=0.01, hi=86400.0)
     recall_repeats: int = spec(200, kind=int, lo=1, doc="timing repeats of the batched recall")
     plot_paths: int = spec(20, kind=int, lo=0, doc="test paths drawn in the path plot")
     extra_queries: int = spec(0, kind=int, lo=0, hi=1_000_000,
@@ -109,7 +109,7 @@ class EvaluateParams:
 
 @dataclass(frozen=True)
 class Resources:
-    n_jobs: int = spec(2, kind=int, lo=-1, doc="worker processes; -1: all cores")
+    n_jobs: int = spec(2, kind=int, lo=-1, hi=4096, doc="worker processes; -1: all cores")
     backend: str = spec("local", kind=str, choices=BACKENDS)
     address: str = spec("", kind=str, doc="scheduler address for the dask backend")
 
@@ -152,6 +152,11 @@ def to_plain(obj) -> Any:
     return obj
 
 
+# Bounds for values whose field names none: they keep every product of params (timeouts,
+# array sizes) finite and inside int64.
+DEFAULT_HI = {int: 10**9, float: 1e9}
+
+
 def _check_value(where: str, value, meta) -> Any:
     kind = meta["kind"]
     if kind == "depth":  # an integer, or the word auto
@@ -162,33 +167,34 @@ def _check_value(where: str, value, meta) -> Any:
         kind = int
     if kind is bool:
         if not isinstance(value, bool):
-            raise ParamsError(f"{where}: expected true or false, got {value!r}")
+            raise ParamsError(f"{where}: expected true or false, got {short(value)}")
         return value
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ParamsError(f"{where}: expected an integer, got {value!r}")
+            raise ParamsError(f"{where}: expected an integer, got {short(value)}")
     elif kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ParamsError(f"{where}: expected a number, got {value!r}")
+            raise ParamsError(f"{where}: expected a number, got {short(value)}")
         value = float(value)
         if not math.isfinite(value):
-            raise ParamsError(f"{where}: expected a finite number, got {value!r}")
+            raise ParamsError(f"{where}: expected a finite number, got {short(value)}")
     elif kind is str:
         if not isinstance(value, str):
-            raise ParamsError(f"{where}: expected a string, got {value!r}")
+            raise ParamsError(f"{where}: expected a string, got {short(value)}")
     elif kind is list:
         if not isinstance(value, list) or not value:
-            raise ParamsError(f"{where}: expected a non-empty list, got {value!r}")
+            raise ParamsError(f"{where}: expected a non-empty list, got {short(value)}")
         for v in value:
             if meta["choices"] and v not in meta["choices"]:
-                raise ParamsError(f"{where}: unknown entry {v!r}; choose from {list(meta['choices'])}")
+                raise ParamsError(f"{where}: unknown entry {short(v)}; choose from {list(meta['choices'])}")
         return tuple(value)
     if meta["choices"] and value not in meta["choices"]:
-        raise ParamsError(f"{where}: unknown value {value!r}; choose from {list(meta['choices'])}")
+        raise ParamsError(f"{where}: unknown value {short(value)}; choose from {list(meta['choices'])}")
     if meta["lo"] is not None and value < meta["lo"]:
-        raise ParamsError(f"{where}: must be >= {meta['lo']}, got {value!r}")
-    if meta["hi"] is not None and value > meta["hi"]:
-        raise ParamsError(f"{where}: must be <= {meta['hi']}, got {value!r}")
+        raise ParamsError(f"{where}: must be >= {meta['lo']}, got {short(value)}")
+    hi = meta["hi"] if meta["hi"] is not None else DEFAULT_HI.get(kind)
+    if hi is not None and value > hi:
+        raise ParamsError(f"{where}: must be <= {hi}, got {short(value)}")
     return value
 
 
@@ -196,7 +202,7 @@ def build_section(name: str, raw, source: str = "params.yaml"):
     cls = SECTIONS[name]
     raw = {} if raw is None else raw
     if not isinstance(raw, dict):
-        raise ParamsError(f"{source}: key '{name}': expected a mapping, got {raw!r}")
+        raise ParamsError(f"{source}: key '{name}': expected a mapping, got {short(raw)}")
     known = {f.name: f for f in fields(cls)}
     unknown = sorted(set(raw) - set(known))
     if unknown:
@@ -217,20 +223,44 @@ def parse_params(doc, source: str = "params.yaml") -> Params:
     env = doc.get("env")
     if not isinstance(env, str) or not env:
         raise ParamsError(f"{source}: key 'env': expected the path of an environment file, "
-                          f"e.g. data/envs/paper2d.yaml, got {env!r}")
+                          f"e.g. data/envs/paper2d.yaml, got {short(env)}")
     seed = doc.get("seed", 1)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 < seed < 2**31:
-        raise ParamsError(f"{source}: key 'seed': expected an integer in 1..2^31-1, got {seed!r}")
+        raise ParamsError(f"{source}: key 'seed': expected an integer in 1..2^31-1, got {short(seed)}")
     sections = {name: build_section(name, doc.get(name), source) for name in SECTIONS}
     return Params(env=env, seed=seed, raw=doc, **sections)
+
+
+def available_memory() -> int:
+    """Bytes this machine can still give (MemAvailable), or 0 where /proc does not say."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0
+
+
+def check_sizes(params: Params, dimension: int, source: str = "params.yaml") -> None:
+    """Refuse, before any stage starts, a dataset that cannot fit in memory.
+
+    The largest per-pair footprint is training's: every network's two inputs and
+    target per pair, as float64 and float32 copies, plus the endpoints.
+    """
+    n = params.sample.n_pairs
+    networks = 2 ** params.midpoints.depth - 1
+    per_pair = 8 * dimension * (2 + 3 * networks) * 3
+    need, have = n * per_pair, available_memory()
+    if have and need > have:
+        raise ParamsError(f"{source}: key 'sample.n_pairs': {n} pairs in dimension {dimension} need "
+                          f"about {need / 2**30:.1f} GiB of memory to train on, but "
+                          f"{have / 2**30:.1f} GiB are available; lower sample.n_pairs to at most "
+                          f"{have // per_pair}")
 
 
 def load_params(path="params.yaml") -> Params:
     p = Path(path)
     if not p.is_file():
         raise ParamsError(f"{p}: not found; run from the project root, where params.yaml lives")
-    try:
-        doc = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
-        raise ParamsError(f"{p}: malformed YAML: {str(exc).splitlines()[0]}") from None
-    return parse_params(doc, str(p))
+    return parse_params(load_yaml(p, lambda problem: ParamsError(f"{p}: {problem}")), str(p))

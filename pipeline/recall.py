@@ -354,6 +354,8 @@ def weights_digest(path: Path) -> str:
 
 def load_model(model_dir: Path) -> Model:
     """Load a model directory written by the train stage (card.json + weights.pt)."""
+    from .modelcard import check_weights, read_card
+
     model_dir = Path(model_dir)
     card_path = model_dir / "card.json"
     weights_path = model_dir / "weights.safetensors"
@@ -361,7 +363,7 @@ def load_model(model_dir: Path) -> Model:
         if not p.is_file():
             raise ArtifactError(f"{p}: not found; train a model first (`pipeline run train`) or "
                                 f"pass --model with a trained model directory")
-    card = art.read_json(card_path)
+    card = read_card(card_path)
     if card.get("card_version") != CARD_VERSION:
         raise ArtifactError(f"{card_path}: card version {card.get('card_version')}, expected "
                             f"{CARD_VERSION}; retrain with this version (`pipeline run train`)")
@@ -382,6 +384,7 @@ def load_model(model_dir: Path) -> Model:
     except KeyError as exc:
         raise ArtifactError(f"{weights_path}: missing tensor {exc}; the weights do not match the "
                             f"card's architecture") from None
+    check_weights(card, layers, weights_path)
     norm = card["normalisation"]
     return Model(depth=card["depth"], dim=card["dimension"], low=np.asarray(norm["low"], float),
                  high=np.asarray(norm["high"], float), layers=layers, card=card,

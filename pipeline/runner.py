@@ -22,13 +22,14 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .cache import Cache
+from .cache import Cache, CorruptObject
 from .dag import Dag, plan_order, topo_order
-from .errors import ArtifactError, RunLocked, StageFailed, describe_exit
-from .hashing import STATE_DIR, Hasher
+from .errors import ArtifactError, Interrupted, RunLocked, StageFailed, describe_exit
+from .hashing import STATE_DIR, Hasher, check_state_dir
 from .imports import check_imports, drop_imports, superseded
 from .lockfile import (StageStatus, current_entry, info_of, lock_text, read_lock, stage_status,
                        write_lock)
+from .procs import alive, child_dies_with_us, raise_on_termination, restore
 
 RUN_LOCK = f"{STATE_DIR}/run.lock"
 HISTORY = f"{STATE_DIR}/history"
@@ -43,12 +44,17 @@ class StageResult:
 
 
 DVC_LOCK = ".dvc/tmp/lock"
+ORPHAN_WAIT_S = 60.0  # how long a run waits for the stage of a killed run to stop
 
 
 def _flock(path: Path):
     """An open file holding an exclusive ``flock`` on ``path``, or None if another holds it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fh = open(path, "a+")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(path, "a+")
+    except OSError as exc:
+        raise ArtifactError(f"{path}: cannot create the workspace lock ({exc.strerror or exc}); "
+                            f"check the permissions and free space of its folder") from None
     try:
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -59,25 +65,51 @@ def _flock(path: Path):
     return fh, None
 
 
-@contextlib.contextmanager
-def workspace_lock(root: Path):
-    """Hold an exclusive lock on the workspace for the whole run.
+def _holder_pid(holder: str) -> int | None:
+    pid = holder.split(",")[0].removeprefix("pid ").strip()
+    return int(pid) if pid.isdigit() else None
 
-    The lock is an ``flock`` on ``.pipeline/run.lock``: the kernel releases it
-    when its process dies, so a run killed with SIGKILL never leaves a lock that
-    blocks the next one; the pid in the file only serves the message.  Where
-    ``.dvc/`` exists, DVC's own repository lock (``.dvc/tmp/lock``, an ``flock``
-    too, through zc.lockfile) is taken as well, so ``pipeline run`` and
-    ``dvc repro`` exclude each other in both directions.
-    """
-    root = Path(root)
-    held = []
-    try:
+
+def _run_lock(root: Path):
+    """The workspace's run lock; waits while its holder is the stage of a killed run."""
+    deadline, said = time.monotonic() + ORPHAN_WAIT_S, False
+    while True:
         fh, holder = _flock(root / RUN_LOCK)
-        if fh is None:
+        if fh is not None:
+            return fh
+        pid = _holder_pid(holder)
+        if pid is None or alive(pid):
             raise RunLocked(f"another `pipeline run` ({holder}) is running in this workspace; wait "
                             f"for it to finish (outputs are never written by two runs at once)")
-        held.append(fh)
+        if time.monotonic() > deadline:
+            raise RunLocked(f"the stage of an interrupted run ({holder}) still holds this workspace "
+                            f"after {ORPHAN_WAIT_S:.0f} s; find it with `fuser {RUN_LOCK}` and stop it")
+        if not said:  # its runner is gone: the holder is its stage, stopping
+            print(f"waiting for the stage of an interrupted run ({holder}) to stop", file=sys.stderr,
+                  flush=True)
+            said = True
+        time.sleep(0.05)
+
+
+@contextlib.contextmanager
+def workspace_lock(root: Path):
+    """Hold an exclusive lock on the workspace for the whole run; yields the locked files.
+
+    The lock is an ``flock`` on ``.pipeline/run.lock``: the kernel releases it
+    when the last process holding it dies, so a run killed with SIGKILL never
+    leaves a lock that blocks the next one; the pid in the file only serves the
+    message.  Where ``.dvc/`` exists, DVC's own repository lock
+    (``.dvc/tmp/lock``, an ``flock`` too, through zc.lockfile) is taken as well,
+    so ``pipeline run`` and ``dvc repro`` exclude each other in both directions.
+    Stage processes inherit both: while the stage of a killed run is still
+    stopping (it gets SIGTERM when its runner dies), the locks are held, and a
+    new run waits for it instead of racing it over the stage's files.
+    """
+    root = Path(root)
+    check_state_dir(root)
+    held = []
+    try:
+        held.append(_run_lock(root))
         if (root / ".dvc").is_dir():
             dfh, holder = _flock(root / DVC_LOCK)
             if dfh is None:
@@ -91,7 +123,7 @@ def workspace_lock(root: Path):
             f.write(str(os.getpid()) if f is not held[0] else
                     f"pid {os.getpid()}, started {time.strftime('%Y-%m-%d %H:%M:%S')}")
             f.flush()
-        yield
+        yield held
     finally:
         for f in held:
             fcntl.flock(f, fcntl.LOCK_UN)
@@ -102,27 +134,33 @@ def _stage_env(verbose: bool) -> dict:
     env = dict(os.environ)
     env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
     env["PIPELINE_UNDER_RUNNER"] = "1"  # the runner reports interrupts, in one line
+    env["PIPELINE_RUNNER_PID"] = str(os.getpid())  # the stage dies with this process
     if verbose:
         env["PIPELINE_VERBOSE"] = "1"
     return env
 
 
-def run_stage_cmd(dag: Dag, name: str, verbose: bool = False) -> float:
-    """Run one stage's command; raise StageFailed on a non-zero exit."""
+def run_stage_cmd(dag: Dag, name: str, verbose: bool = False, lock_fds: tuple = ()) -> float:
+    """Run one stage's command; raise StageFailed on a non-zero exit.
+
+    The stage gets SIGTERM from the kernel if this process dies (even by
+    SIGKILL), holds the workspace locks too (``lock_fds``), and is waited for on
+    an interrupt: this process never exits while its stage still runs.
+    """
     st = dag.stages[name]
     t0 = time.monotonic()
-    proc = subprocess.Popen(st.cmd, shell=True, cwd=dag.root, env=_stage_env(verbose))
+    proc = subprocess.Popen(st.cmd, shell=True, cwd=dag.root, env=_stage_env(verbose),
+                            preexec_fn=child_dies_with_us(signal.SIGTERM),
+                            pass_fds=tuple(lock_fds))
     try:
         rc = proc.wait()
-    except KeyboardInterrupt:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+    except KeyboardInterrupt as exc:  # Ctrl-C (the stage got it too), SIGTERM, SIGHUP
+        _stop_stage(proc, signal.SIGINT if not isinstance(exc, Interrupted) else signal.SIGTERM)
         raise
-    if rc == 128 + signal.SIGINT:
+    if rc in (128 + signal.SIGINT, -signal.SIGINT):
         raise KeyboardInterrupt
+    if rc in (128 + signal.SIGTERM, -signal.SIGTERM, 128 + signal.SIGHUP, -signal.SIGHUP):
+        raise Interrupted(abs(rc) & 127 if rc < 0 else rc - 128)
     if rc != 0:
         exc = StageFailed(f"stage '{name}' failed ({describe_exit(rc)}); its outputs were not recorded in "
                           f"dvc.lock. Fix the problem above and rerun `pipeline run {name}`.")
@@ -130,6 +168,22 @@ def run_stage_cmd(dag: Dag, name: str, verbose: bool = False) -> float:
             exc.exit_code = rc  # a bad environment, params or artefact keeps its own exit code
         raise exc
     return time.monotonic() - t0
+
+
+def _stop_stage(proc, sig: int, grace: float = 20.0) -> None:
+    """Ask the stage to stop, wait for it, and kill it if it does not; never leave it running."""
+    deadline = time.monotonic() + grace
+    while True:
+        try:
+            proc.send_signal(sig)
+            proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            return
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            return
+        except KeyboardInterrupt:  # a second signal while waiting: keep waiting, harder
+            sig = signal.SIGTERM
 
 
 def _passed_through() -> set[int]:
@@ -145,10 +199,11 @@ _PASSED_THROUGH = _passed_through()
 def preflight(root: Path) -> None:
     """Check params.yaml and the environment file before any stage runs."""
     from .env import load_env
-    from .params import load_params
+    from .params import check_sizes, load_params
 
     params = load_params(Path(root) / "params.yaml")
-    load_env(Path(root) / params.env)
+    env = load_env(Path(root) / params.env)
+    check_sizes(params, env.dimension)
 
 
 class Runner:
@@ -157,6 +212,7 @@ class Runner:
         self.root = Path(dag.root)
         self.echo = echo
         self.verbose = verbose
+        check_state_dir(self.root)
         self.hasher = Hasher(self.root)
         self.cache = Cache(self.root)
         self.cache.link_own_cache()  # after `dvc init`: what .pipeline/cache holds, into DVC's cache
@@ -189,15 +245,37 @@ class Runner:
         return entry
 
     def _try_restore(self, name: str) -> bool:
+        """Restore the stage's outputs from the run-cache, every object verified first.
+
+        A corrupt object is reported, removed, and the stage runs instead; it
+        never reaches the workspace.
+        """
         stage = self.dag.stages[name]
         probe = current_entry(self.dag, stage, self.hasher, with_outs=False)
         if any("md5" not in d for d in probe.get("deps", [])):
             return False
         outs = self.cache.lookup_run(probe, sorted(stage.outs))
-        if outs is None:
+        if outs is None or sorted(o["path"] for o in outs) != sorted(stage.outs):
             return False
-        for out in outs:
-            self.cache.restore(out["path"], info_of(out))
+        try:
+            for out in outs:
+                self.cache.verify(out["path"], info_of(out))
+        except FileNotFoundError:  # the cache lost an object since the lookup: just run
+            return False
+        except CorruptObject as exc:
+            self.echo(f"warning: {exc}")
+            return False
+        try:
+            for out in outs:
+                self.cache.restore(out["path"], info_of(out))
+        except CorruptObject as exc:
+            self.echo(f"warning: {exc}")
+            return False
+        except OSError as exc:
+            raise ArtifactError(f"stage '{name}': restoring {out['path']} from the run-cache failed "
+                                f"({exc.strerror or exc}: {exc.filename or ''}); the previous "
+                                f"version, if any, is unchanged. Free space or fix permissions, "
+                                f"then rerun") from None
         self._record(name)
         return True
 
@@ -205,7 +283,14 @@ class Runner:
         names = plan_order(self.dag, target, downstream=downstream, single=single)
         preflight(self.root)
         results: list[StageResult] = []
-        with workspace_lock(self.root) if not dry else contextlib.nullcontext():
+        handlers = raise_on_termination()  # SIGTERM, SIGHUP: unwind like Ctrl-C, stop the stage
+        try:
+            return self._run(names, results, force, dry)
+        finally:
+            restore(handlers)
+
+    def _run(self, names, results, force, dry):
+        with workspace_lock(self.root) if not dry else contextlib.nullcontext() as lock:
             if force and not dry:
                 for stage in drop_imports(self.root, names):
                     self.echo(f"Dropped the imported dataset of stage '{stage}' (--force)")
@@ -237,7 +322,8 @@ class Runner:
                     continue
                 self.echo(f"Running stage '{name}' ({why}): {self.dag.stages[name].cmd}")
                 try:
-                    secs = run_stage_cmd(self.dag, name, self.verbose)
+                    secs = run_stage_cmd(self.dag, name, self.verbose,
+                                         tuple(f.fileno() for f in lock))
                     self._record(name)
                 except (StageFailed, ArtifactError) as exc:
                     results.append(StageResult(name, "failed", detail=str(exc)))
@@ -265,13 +351,22 @@ class Runner:
         return imported, superseded(self.dag, names, imported, sinks), problems
 
     def _save_history(self) -> None:
-        """Keep a copy of dvc.lock per run, for `pipeline diff run:N`."""
+        """Keep a copy of dvc.lock per run, for `pipeline diff run:N` (a full disk only warns)."""
         hist = self.root / HISTORY
-        hist.mkdir(parents=True, exist_ok=True)
-        n = len(list(hist.glob("*.lock")))
-        meta = {"time": time.strftime("%Y-%m-%d %H:%M:%S")}
-        (hist / f"{n + 1:05d}.lock").write_text(f"# {json.dumps(meta)}\n"
-                                                 + lock_text(self.lock, topo_order(self.dag)))
+        try:
+            hist.mkdir(parents=True, exist_ok=True)
+            n = len(list(hist.glob("*.lock")))
+            meta = {"time": time.strftime("%Y-%m-%d %H:%M:%S")}
+            target = hist / f"{n + 1:05d}.lock"
+            tmp = hist / f".{n + 1:05d}.lock.{os.getpid()}.tmp"
+            try:
+                tmp.write_text(f"# {json.dumps(meta)}\n" + lock_text(self.lock, topo_order(self.dag)))
+                os.replace(tmp, target)
+            finally:
+                tmp.unlink(missing_ok=True)
+        except OSError as exc:
+            self.echo(f"warning: this run was not added to the history for `pipeline diff` "
+                      f"({exc.strerror or exc})")
 
 
 def run(dag: Dag, target="all", *, downstream=False, single=False, force=False, dry=False,

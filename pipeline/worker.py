@@ -30,6 +30,14 @@ def run_job(job):
 
 
 def main() -> int:
+    import os
+    import signal
+
+    from .procs import die_with_parent
+
+    parent = os.environ.get("PIPELINE_WORKER_PARENT")
+    if parent and parent.isdigit():
+        die_with_parent(signal.SIGKILL, int(parent))
     job = pickle.loads(sys.stdin.buffer.read())
     result = run_job(job)
     sys.stdout.buffer.write(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL))

@@ -11,6 +11,11 @@ from . import env, geometry, planning, worker  # noqa: F401  (the ops' own modul
 # Ctrl-C reaches the whole process group.  Workers ignore it from birth (the fork
 # server passes its handlers to the children it forks): the stage process alone
 # reports it, once, and its exit ends the daemonic workers.
+import os  # noqa: E402
 import signal  # noqa: E402
 
+from .procs import die_with_parent  # noqa: E402
+
 signal.signal(signal.SIGINT, signal.SIG_IGN)
+SERVER_PID = os.getpid()  # the fork server's pid, as its forked children see it
+die_with_parent(signal.SIGKILL)  # the stage process's death ends the fork server at once

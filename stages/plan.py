@@ -5,8 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import hashlib
-import json
 import shutil
 
 import numpy as np
@@ -17,6 +15,7 @@ from pipeline import artifacts as art
 from pipeline import feasibility, paths
 from pipeline.env import Environment, load_env
 from pipeline.errors import UnsolvableError
+from pipeline.fingerprint import stage_fingerprint
 from pipeline.geometry import path_length
 from pipeline.hashing import md5_file
 from pipeline.parallel import n_workers, run_chunks
@@ -88,10 +87,19 @@ def _plan_jobs(env, params: Params, pair_ids, starts, goals, skip: set):
 
 
 def partial_dir(root: Path, env: Environment, params: Params, endpoints_md5: str) -> Path:
-    """Where finished chunks of one planning run wait, keyed by everything that shapes them."""
-    key = json.dumps({"env": env.canonical_json(), "plan": params.section_dict("plan"),
-                      "seed": params.seed, "endpoints": endpoints_md5}, sort_keys=True)
-    return root / ".pipeline" / "partial" / "plan" / hashlib.sha256(key.encode()).hexdigest()[:16]
+    """Where finished chunks of one planning run wait, keyed by the stage's full fingerprint:
+    its code, params and inputs (:mod:`pipeline.fingerprint`).  Chunks kept under any other
+    key were planned by other code or params and are discarded."""
+    extra = {"env": env.canonical_json(), "plan": params.section_dict("plan"),
+             "seed": params.seed, "endpoints": endpoints_md5}
+    return root / ".pipeline" / "partial" / "plan" / stage_fingerprint(extra)[:16]
+
+
+def _discard_other_partials(part: Path) -> None:
+    if part.parent.is_dir():
+        for other in part.parent.iterdir():
+            if other != part:
+                shutil.rmtree(other, ignore_errors=True)
 
 
 def run_plan(params: Params, root: Path = Path(".")) -> dict:
@@ -113,6 +121,7 @@ def run_plan(params: Params, root: Path = Path(".")) -> dict:
     p = params.plan
     n_chunks = -(-len(pair_ids) // p.chunk_size)
     part = partial_dir(root, env, params, md5_file(root / paths.ENDPOINTS))
+    _discard_other_partials(part)
     done = {int(f.stem.split("-")[1]) for f in part.glob("chunk-*.parquet")} if part.is_dir() else set()
     if done:
         say(f"plan: resuming: {len(done)} of {n_chunks} chunks were planned by an earlier run")
@@ -122,7 +131,8 @@ def run_plan(params: Params, root: Path = Path(".")) -> dict:
     schema = _raw_schema(env.dimension).append(pa.field("seconds", pa.float64()))
     todo = sum(min(p.chunk_size, len(pair_ids) - c * p.chunk_size) for c in range(n_chunks)
                if c not in done)
-    timeout = p.time_limit * p.restarts * p.chunk_size + 120  # the safety net of every solve, plus slack
+    # the safety net of every solve, plus slack (capped: a timeout must stay a finite, small float)
+    timeout = min(p.time_limit * p.restarts * p.chunk_size + 120, 7 * 86400)
     jobs = _plan_jobs(env, params, pair_ids, starts, goals, done)
     todo_chunks = [c for c in range(n_chunks) if c not in done]
     results = run_chunks(jobs, params.resources, "plan", timeout=timeout, total=todo)

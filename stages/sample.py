@@ -10,7 +10,7 @@ import pyarrow as pa
 from pipeline import artifacts as art
 from pipeline import paths
 from pipeline.env import load_env
-from pipeline.params import Params
+from pipeline.params import Params, check_sizes
 from pipeline.progress import say
 from pipeline.sampling import sample_endpoints
 from pipeline.seeds import derive_seed
@@ -19,6 +19,7 @@ from pipeline.stage_main import stage_main
 
 def run_sample(params: Params, root: Path = Path(".")) -> dict:
     env = load_env(root / params.env)
+    check_sizes(params, env.dimension)
     p = params.sample
     starts, goals, stats = sample_endpoints(env, p.n_pairs, derive_seed(params.seed, "sample"),
                                             p.max_redraws)

@@ -66,10 +66,11 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     gate = train_gate(model, xn, yo, tr, va, cfg) if tp.experts > 1 else None
     if gate is not None:
         info["gate_accuracy"] = gate[1]
-    save_model(root / paths.MODEL_DIR, model, curves, info, env, depth, params, scale,
-               dataset_md5=md5_file(root / paths.MIDPOINTS),
-               split={"n_train": len(train_ids), "n_val": len(val_ids), "n_test": len(test_ids),
-                      "test_pair_ids": test_ids.tolist()}, gate=gate[0] if gate else None)
+    with art.atomic_dir(root / paths.MODEL_DIR) as model_dir:  # the whole folder, or nothing
+        save_model(model_dir, model, curves, info, env, depth, params, scale,
+                   dataset_md5=md5_file(root / paths.MIDPOINTS),
+                   split={"n_train": len(train_ids), "n_val": len(val_ids), "n_test": len(test_ids),
+                          "test_pair_ids": test_ids.tolist()}, gate=gate[0] if gate else None)
     art.write_json(root / paths.TRAIN_TIMING, {
         "train_seconds": info["train_seconds"], "epochs_run": info["epochs_run"],
         "steps": info["steps"], "networks": data.k, "train_pairs": len(train_ids),
