@@ -38,6 +38,7 @@ stages:
       - pipeline/artifacts.py
       - pipeline/env.py
       - pipeline/errors.py
+      - pipeline/fastpath.py
       - pipeline/feasibility.py
       - pipeline/fingerprint.py
       - pipeline/geometry.py
@@ -49,6 +50,7 @@ stages:
       - pipeline/planning.py
       - pipeline/procs.py
       - pipeline/progress.py
+      - pipeline/reuse.py
       - pipeline/seeds.py
       - pipeline/stage_main.py
       - pipeline/worker.py
@@ -92,6 +94,7 @@ stages:
       - pipeline/artifacts.py
       - pipeline/env.py
       - pipeline/errors.py
+      - pipeline/fastpath.py
       - pipeline/geometry.py
       - pipeline/inputs.py
       - pipeline/parallel.py
@@ -100,6 +103,7 @@ stages:
       - pipeline/planning.py
       - pipeline/procs.py
       - pipeline/progress.py
+      - pipeline/reuse.py
       - pipeline/seeds.py
       - pipeline/smoothing.py
       - pipeline/stage_main.py
@@ -159,6 +163,7 @@ stages:
       - pipeline/procs.py
       - pipeline/progress.py
       - pipeline/recall.py
+      - pipeline/reuse.py
       - pipeline/seeds.py
       - pipeline/stage_main.py
       - pipeline/training.py

@@ -15,6 +15,8 @@ plan:
   goal_bias: 0.05
   chunk_size: 32       # pairs per worker process; part of the RNG derivation
   probe_pairs: 50      # stop early if none of the first N pairs solves
+  reuse: none          # valid: after an obstacle edit keep the solves that stay clear, replan the rest
+  reuse_gain: 0.01     # ... and replan pairs that space freed by the edit could shorten by > 1%
 
 filter:
   max_std: 2.0         # drop paths whose length deviates by more than 2 std from the mean
@@ -43,6 +45,9 @@ train:
   lr_decay: true       # cosine decay to max_epochs
   experts: 4           # K hierarchies trained winner-takes-all; recall keeps the shortest clear path
   expert_levels: 3     # ... each with its own top 3 levels (where routes part); deeper ones shared
+  reuse: none          # warm: start from the previous model when it has the same shape
+  warm_patience: 10    # ... and stop after this many epochs without validation gain
+  warm_lr: 0.0003      # ... at this learning rate
 
 evaluate:
   planner: RRT

@@ -241,10 +241,14 @@ class Cache:
 
     # -- DVC's run-cache ----------------------------------------------------
     @staticmethod
-    def run_key(entry: dict, out_paths: list[str]) -> str:
-        """DVC's run-cache key: the lock entry with its outputs as bare paths, sizes left out."""
+    def run_key(entry: dict, out_paths: list[str], base: str | None = None) -> str:
+        """DVC's run-cache key: the lock entry with its outputs as bare paths, sizes left out;
+        for a stage that derives its result from its previous version, that version too
+        (DVC never asks for such a key, so it never restores an incremental result)."""
         key = {k: v for k, v in entry.items() if k != "outs"}
         key["outs"] = list(out_paths)
+        if base is not None:
+            key["derived_from"] = base
         return _dvc_sha256(key)
 
     @staticmethod
@@ -253,12 +257,12 @@ class Cache:
         deps = entry.get("deps") or []
         return bool(entry.get("cmd") and deps and entry.get("outs")) and all("md5" in d for d in deps)
 
-    def save_run(self, entry: dict) -> None:
+    def save_run(self, entry: dict, base: str | None = None) -> None:
         if not self._hashable(entry):
             return
         from .lockfile import dvc_yaml_text
 
-        key = self.run_key(entry, [o["path"] for o in entry["outs"]])
+        key = self.run_key(entry, [o["path"] for o in entry["outs"]], base)
         path = self.runs / key[:2] / key / _dvc_sha256(entry)
         if path.is_file():
             return
@@ -267,11 +271,11 @@ class Cache:
         tmp.write_text(dvc_yaml_text(entry))
         os.replace(tmp, path)
 
-    def lookup_run(self, entry: dict, out_paths: list[str]) -> list[dict] | None:
+    def lookup_run(self, entry: dict, out_paths: list[str], base: str | None = None) -> list[dict] | None:
         """The outputs of the newest run-cache entry for ``entry`` whose objects are all cached."""
         if not self._hashable({**entry, "outs": out_paths}):
             return None
-        key = self.run_key(entry, out_paths)
+        key = self.run_key(entry, out_paths, base)
         try:
             files = sorted(self.runs.joinpath(key[:2], key).iterdir(),
                            key=lambda f: f.stat().st_mtime, reverse=True)

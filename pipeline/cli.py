@@ -121,10 +121,18 @@ def status(ctx, as_json, quiet):
     elif not stale:
         click.echo("Data and pipelines are up to date.")
     else:
+        from .lockfile import read_lock, stage_params
+
+        lock = read_lock(Path("."))
         for s in stale:
             click.echo(f"{s.name}:")
             for r in s.reasons:
                 click.echo(f"    {r}")
+            prev = (lock.get(s.name) or {}).get("outs") or []
+            if runner.incremental({"params": stage_params(d, d.stages[s.name])}) and prev:
+                click.echo(f"    next run: incremental, from the recorded {prev[0]['path']} "
+                           f"({str(prev[0].get('md5', '?'))[:8]}); `pipeline run --force` for a "
+                           f"fresh result")
     if stale:
         sys.exit(1)
 

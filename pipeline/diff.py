@@ -259,6 +259,7 @@ def data_diff(old, new) -> str:
     if ma.get("env_hash") != mb.get("env_hash"):
         out.append(f"environment: {ma.get('env_name')} ({ma.get('env_hash')}) -> "
                    f"{mb.get('env_name')} ({mb.get('env_hash')})")
+    out += derivation_lines(mb)
     if "pair_id" in fa and "pair_id" in fb:
         ia = set(ta.column("pair_id").to_pylist())
         ib = set(tb.column("pair_id").to_pylist())
@@ -294,6 +295,27 @@ def _dimension(table) -> int | None:
         if pa.types.is_fixed_size_list(t):
             return t.list_size
     return None
+
+
+def derivation_lines(meta: dict) -> list[str]:
+    """What a reused (incremental) artefact says about the version it was derived from."""
+    extra = meta.get("extra") if isinstance(meta.get("extra"), dict) else {}
+    src = extra.get("derived_from")
+    if not src:
+        return ["made: fresh (not derived from an earlier version)"] if meta else []
+    env = f" (environment {src['env_name']} {src['env_hash']})" if src.get("env_hash") else ""
+    lines = [f"made: incrementally, from {src['path']} md5 {src['md5']}{env}"]
+    r = extra.get("reuse") or {}
+    if "solves_kept" in r:
+        lines.append(f"reuse: kept {r['solves_kept']} solves, replanned {r['solves_replanned']} "
+                     f"({100 * r.get('replanned_fraction', 0):.1f}%): {r['invalid_solves']} collided "
+                     f"with the new obstacles, {r['freed_space_pairs']} pairs near freed space, "
+                     f"{r['new_pairs']} new pairs, {r['unsolved_solves']} unsolved before")
+    elif "pairs_kept" in r:
+        lines.append(f"reuse: {r['pairs_kept']} pairs kept, {r['pairs_partly']} with new restarts, "
+                     f"{r['pairs_redone']} smoothed again ({r['restarts_smoothed']} of "
+                     f"{r['restarts']} restarts smoothed)")
+    return lines
 
 
 def _ids(ids) -> str:

@@ -34,6 +34,8 @@ class TrainConfig:
     experts: int = 1          # K hierarchies trained winner-takes-all (1: plain regression)
     expert_nodes: int = 0     # nodes 1..E (heap order) have K copies; deeper ones one, shared
     relax: float = 0.05       # share of each pair's weight spread over the losing experts
+    patience_on_mean: bool = False  # patience counts epochs without a 0.1% gain of the mean
+                                    # validation loss (a warm start), not of any one network
 
 
 class BatchedMLP:
@@ -133,7 +135,7 @@ class Adam:
         self.flat.addcdiv_(self.m, denom, value=-lr / (1 - self.b1 ** self.t))
 
 
-def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=None):
+def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=None, init_flat=None):
     """Train K networks on (K, N, in) -> (K, N, out) arrays (already normalised).
 
     Returns (model, curves, info): curves holds per-epoch train and validation
@@ -146,7 +148,7 @@ def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=
     torch.set_flush_denormal(True)  # Adam's tiny second moments: denormals are slow
     try:
         with torch.no_grad():
-            return _train(x_train, y_train, x_val, y_val, cfg, assign_init)
+            return _train(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat)
     finally:
         torch.set_num_threads(prev_threads)
         torch.set_flush_denormal(False)
@@ -196,7 +198,19 @@ def _weights(assign, expert, k_exp, relax):
     return w
 
 
-def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None):
+def _val_loss(model, xv, yv, expert_t, expert, k_exp):
+    """Per network, the validation MSE (an expert's networks on the pairs its expert wins)."""
+    sq = ((model.forward(xv) - yv) ** 2).mean(dim=2)  # (K*M, Nv)
+    if k_exp == 1:
+        return sq.mean(dim=1)
+    won = torch.stack([sq[expert_t == j].sum(dim=0) for j in range(k_exp)]).argmin(dim=0)
+    wv = _weights(won, expert, k_exp, 0.0)
+    n_won = wv.sum(dim=1)
+    # an expert that wins no validation pair is judged on all of them
+    return torch.where(n_won > 0, (sq * wv).sum(dim=1) / n_won.clamp(min=1.0), sq.mean(dim=1))
+
+
+def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=None):
     """x, y: (M, N, .) per-node tables; with ``cfg.experts`` K > 1 every node has K copies
     (network j * M + k), each pair is weighted towards the expert whose whole path fits it
     best (re-decided every epoch, starting from ``assign_init``): multiple-choice learning,
@@ -212,6 +226,10 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None):
     model = BatchedMLP(k, n_in, n_out, cfg.hidden_layers, cfg.hidden_units, generator=gen)
     xt = torch.as_tensor(x_train[node], dtype=torch.float32)
     yt = torch.as_tensor(y_train[node], dtype=torch.float32)
+    if init_flat is not None:  # warm start: every parameter from an earlier model of this shape
+        model.flat.copy_(torch.as_tensor(np.asarray(init_flat, dtype=np.float32).reshape(-1)))
+        if assign_init is None and k_exp > 1:  # each pair to the warm expert that fits it best
+            assign_init = _pair_errors(model, xt, yt, expert_t, k_exp).argmin(dim=0)
     has_val = x_val is not None and x_val.shape[1] > 0
     xv = torch.as_tensor(x_val[node], dtype=torch.float32) if has_val else None
     yv = torch.as_tensor(y_val[node], dtype=torch.float32) if has_val else None
@@ -228,6 +246,11 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None):
     best_params = [p.clone() for p in model.params]
     best_epoch = torch.zeros(k, dtype=torch.int64)
     since_best = 0
+    best_mean = math.inf
+    if init_flat is not None and has_val:  # the warm start itself is the first candidate (epoch 0)
+        best_val = _val_loss(model, xv, yv, expert_t, expert, k_exp)
+        best_mean = float(best_val.mean())
+        warm_val = best_val.tolist()
     step = 0
     t0 = time.perf_counter()
     for epoch in range(cfg.max_epochs):
@@ -249,28 +272,25 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None):
         curves["epoch"].append(epoch + 1)
         curves["train"].append((train_sum / w.sum(dim=1)).tolist())
         if has_val:
-            sq = ((model.forward(xv) - yv) ** 2).mean(dim=2)  # (K*M, Nv)
-            if k_exp > 1:  # each expert network is judged on the validation pairs its expert wins
-                won = torch.stack([sq[expert_t == j].sum(dim=0) for j in range(k_exp)]).argmin(dim=0)
-                wv = _weights(won, expert, k_exp, 0.0)
-                n_won = wv.sum(dim=1)
-                # an expert that wins no validation pair is judged on all of them
-                val = torch.where(n_won > 0, (sq * wv).sum(dim=1) / n_won.clamp(min=1.0),
-                                  sq.mean(dim=1))
-            else:
-                val = sq.mean(dim=1)
+            val = _val_loss(model, xv, yv, expert_t, expert, k_exp)
             curves["val"].append(val.tolist())
             better = val < best_val
+            if cfg.patience_on_mean:
+                mean_val = float(torch.minimum(val, best_val).mean())
+                if mean_val < best_mean * (1 - 1e-3):
+                    best_mean, since_best = mean_val, 0
+                else:
+                    since_best += 1
             if bool(better.any()):
                 best_val = torch.where(better, val, best_val)
                 best_epoch = torch.where(better, epoch + 1, best_epoch)
                 for bp, p in zip(best_params, model.params):
                     bp[better] = p[better]
-                since_best = 0
-            else:
+                since_best = 0 if not cfg.patience_on_mean else since_best
+            elif not cfg.patience_on_mean:
                 since_best += 1
-                if cfg.patience and since_best >= cfg.patience:
-                    break
+            if cfg.patience and since_best >= cfg.patience:
+                break
     seconds = time.perf_counter() - t0
     if has_val:
         for bp, p in zip(best_params, model.params):
@@ -282,6 +302,8 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None):
     info = {"epochs_run": len(curves["epoch"]), "best_epoch": max(best_epochs),
             "best_epochs": best_epochs, "steps": step, "train_seconds": seconds,
             "experts": k_exp, "expert_nodes": int(m_e), "expert_pairs": share}
+    if init_flat is not None and has_val:  # best epoch 0: the warm start's own weights were kept
+        info["warm_start_val"] = warm_val
     return model, curves, info
 
 

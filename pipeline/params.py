@@ -48,6 +48,12 @@ class PlanParams:
     goal_bias: float = spec(0.05, kind=float, lo=0.0, hi=1.0)
     chunk_size: int = spec(32, kind=int, lo=1, doc="pairs per worker process (fixes the RNG streams)")
     probe_pairs: int = spec(50, kind=int, lo=1, doc="stop if none of the first N pairs solves")
+    reuse: str = spec("none", kind=str, choices=("none", "valid"),
+                      doc="after an environment edit, keep the previous version's solves that are "
+                          "still collision-free and replan the rest (plan and smooth)")
+    reuse_gain: float = spec(0.01, kind=float, lo=0.0, hi=1.0,
+                             doc="with reuse: also replan a pair when space freed by the edit could "
+                                 "shorten its path by more than this share")
 
 
 @dataclass(frozen=True)
@@ -94,6 +100,13 @@ class TrainParams:
                               doc="levels with a copy per expert (where routes part); deeper "
                                   "levels are shared")
     lr_decay: bool = spec(True, kind=bool, doc="cosine decay of the learning rate to max_epochs")
+    reuse: str = spec("none", kind=str, choices=("none", "warm"),
+                      doc="warm: start from the previous model's weights when it has the same "
+                          "shape, and stop when the validation loss no longer improves")
+    warm_patience: int = spec(10, kind=int, lo=1, doc="with reuse warm: epochs without gain before stopping")
+    warm_lr: float = spec(0.0003, kind=float, lo=1e-7, hi=1.0,
+                          doc="with reuse warm: the learning rate (Adam's first steps at the full "
+                              "rate throw a trained model off its optimum)")
 
 
 @dataclass(frozen=True)

@@ -170,11 +170,13 @@ def planner_from_job(job: dict, inflation: float | None = None) -> Planner:
 
 
 def plan_chunk(job: dict) -> list:
-    """Worker op of the plan stage: ``restarts`` solves per pair of ``job["items"]``."""
+    """Worker op of the plan stage: ``restarts`` solves per pair of ``job["items"]``
+    (an item may name its own restart indices as a fourth element: a replan)."""
     planner = planner_from_job(job)
     out = []
-    for pair_id, start, goal in job["items"]:
-        for restart in range(job["restarts"]):
+    for item in job["items"]:
+        pair_id, start, goal = item[:3]
+        for restart in (item[3] if len(item) > 3 else range(job["restarts"])):
             status, states, checks, seconds = planner.solve(start, goal)
             out.append((pair_id, restart, status, states, checks, seconds))
             if job.get("stop_on_success") and status == "exact":

@@ -130,8 +130,9 @@ def workspace_lock(root: Path):
             f.close()
 
 
-def _stage_env(verbose: bool) -> dict:
+def _stage_env(verbose: bool, force: bool = False) -> dict:
     env = dict(os.environ)
+    env["PIPELINE_FORCE"] = "1" if force else "0"  # a stage that can reuse its last version won't
     env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
     env["PIPELINE_UNDER_RUNNER"] = "1"  # the runner reports interrupts, in one line
     env["PIPELINE_RUNNER_PID"] = str(os.getpid())  # the stage dies with this process
@@ -140,7 +141,8 @@ def _stage_env(verbose: bool) -> dict:
     return env
 
 
-def run_stage_cmd(dag: Dag, name: str, verbose: bool = False, lock_fds: tuple = ()) -> float:
+def run_stage_cmd(dag: Dag, name: str, verbose: bool = False, lock_fds: tuple = (),
+                  force: bool = False) -> float:
     """Run one stage's command; raise StageFailed on a non-zero exit.
 
     The stage gets SIGTERM from the kernel if this process dies (even by
@@ -149,7 +151,7 @@ def run_stage_cmd(dag: Dag, name: str, verbose: bool = False, lock_fds: tuple = 
     """
     st = dag.stages[name]
     t0 = time.monotonic()
-    proc = subprocess.Popen(st.cmd, shell=True, cwd=dag.root, env=_stage_env(verbose),
+    proc = subprocess.Popen(st.cmd, shell=True, cwd=dag.root, env=_stage_env(verbose, force),
                             preexec_fn=child_dies_with_us(signal.SIGTERM),
                             pass_fds=tuple(lock_fds))
     try:
@@ -206,6 +208,25 @@ def preflight(root: Path) -> None:
     check_sizes(params, env.dimension)
 
 
+def incremental(entry: dict) -> bool:
+    """Whether a stage with these params derives its result from its previous version
+    (any of its params sections sets ``reuse`` to something other than ``none``)."""
+    for vals in (entry.get("params") or {}).values():
+        for v in (vals or {}).values():
+            if isinstance(v, dict) and v.get("reuse", "none") != "none":
+                return True
+    return False
+
+
+def base_key(previous: dict | None) -> str | None:
+    """What identifies the previous version a reusing stage derives from: the hashes
+    of its last recorded dependencies and outputs."""
+    if not previous:
+        return None
+    items = [[d.get("path"), d.get("md5")] for d in previous.get("deps", []) + previous.get("outs", [])]
+    return json.dumps(items, sort_keys=True)
+
+
 class Runner:
     def __init__(self, dag: Dag, echo=print, verbose: bool = False):
         self.dag = dag
@@ -218,17 +239,21 @@ class Runner:
         self.cache.link_own_cache()  # after `dvc init`: what .pipeline/cache holds, into DVC's cache
         self.lock = read_lock(self.root)
 
-    def _record(self, name: str) -> dict:
+    def _base(self, name: str, entry: dict) -> str | None:
+        """The run-cache's extra key part for a stage that reuses its previous version."""
+        return base_key(self.lock.get(name)) if incremental(entry) else None
+
+    def _record(self, name: str, base: str | None = None) -> dict:
         """Hash the stage's outputs, cache them, and write its lock entry."""
         try:
-            return self._record_unguarded(name)
+            return self._record_unguarded(name, base)
         except OSError as exc:
             raise ArtifactError(f"stage '{name}' finished, but recording it failed "
                                 f"({exc.strerror or exc}: {exc.filename or ''}); it stays stale in "
                                 f"dvc.lock. Free space or fix permissions, then rerun "
                                 f"`pipeline run {name}`") from None
 
-    def _record_unguarded(self, name: str) -> dict:
+    def _record_unguarded(self, name: str, base: str | None) -> dict:
         stage = self.dag.stages[name]
         entry = current_entry(self.dag, stage, self.hasher)
         for out in entry["outs"]:
@@ -238,7 +263,7 @@ class Runner:
             info = info_of(out)
             entries = self.hasher.entries(out["path"]) if info.is_dir else None
             self.cache.store(out["path"], info, entries)
-        self.cache.save_run(entry)
+        self.cache.save_run(entry, base)
         self.lock[name] = entry
         write_lock(self.root, self.lock, topo_order(self.dag))
         self.hasher.save()
@@ -254,7 +279,8 @@ class Runner:
         probe = current_entry(self.dag, stage, self.hasher, with_outs=False)
         if any("md5" not in d for d in probe.get("deps", [])):
             return False
-        outs = self.cache.lookup_run(probe, sorted(stage.outs))
+        base = self._base(name, probe)
+        outs = self.cache.lookup_run(probe, sorted(stage.outs), base)
         if outs is None or sorted(o["path"] for o in outs) != sorted(stage.outs):
             return False
         try:
@@ -276,7 +302,7 @@ class Runner:
                                 f"({exc.strerror or exc}: {exc.filename or ''}); the previous "
                                 f"version, if any, is unchanged. Free space or fix permissions, "
                                 f"then rerun") from None
-        self._record(name)
+        self._record(name, base)
         return True
 
     def run(self, target="all", *, downstream=False, single=False, force=False, dry=False):
@@ -321,10 +347,14 @@ class Runner:
                     results.append(StageResult(name, "restored"))
                     continue
                 self.echo(f"Running stage '{name}' ({why}): {self.dag.stages[name].cmd}")
+                # a forced run is fresh, and is cached as fresh; otherwise a reusing stage's
+                # result is keyed also by the version it derived from
+                base = None if force else self._base(name, current_entry(
+                    self.dag, self.dag.stages[name], self.hasher, with_outs=False))
                 try:
                     secs = run_stage_cmd(self.dag, name, self.verbose,
-                                         tuple(f.fileno() for f in lock))
-                    self._record(name)
+                                         tuple(f.fileno() for f in lock), force)
+                    self._record(name, base)
                 except (StageFailed, ArtifactError) as exc:
                     results.append(StageResult(name, "failed", detail=str(exc)))
                     for rest in names[i + 1:]:

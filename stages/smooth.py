@@ -9,8 +9,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+import hashlib
+
 from pipeline import artifacts as art
-from pipeline import paths
+from pipeline import paths, reuse
 from pipeline.env import load_env
 from pipeline.geometry import path_length
 from pipeline.parallel import run_chunks
@@ -54,12 +56,12 @@ def iter_pair_groups(pf: "art.StreamedParquet", max_pairs: int):
         yield carry
 
 
-def _smooth_jobs(env, params: Params, src: "art.StreamedParquet"):
+def _smooth_jobs(env, params: Params, src: "art.StreamedParquet", tag=("smooth",)):
     for c, t in enumerate(iter_pair_groups(src, params.plan.chunk_size)):
         items = [(int(i), int(r), s.tolist()) for i, r, s in
                  zip(t.column("pair_id").to_numpy(), t.column("restart").to_numpy(),
                      art.column_paths(t, "states"))]
-        yield {"op": smooth_chunk, "env": env.canonical_json(), "seed": derive_seed(params.seed, "smooth", c),
+        yield {"op": smooth_chunk, "env": env.canonical_json(), "seed": derive_seed(params.seed, *tag, c),
                "planner": planner_kwargs(params.plan), "steps": list(params.smooth.steps),
                "items": items, "chunk": c, "units": len(set(i for i, _, _ in items)),
                "raw_length": dict(zip(zip(t.column("pair_id").to_pylist(), t.column("restart").to_pylist()),
@@ -91,6 +93,12 @@ def _best_table(rows, raw_length: dict, dim: int, keep: str) -> pa.Table:
 def run_smooth(params: Params, root: Path = Path(".")) -> dict:
     """Smooth chunk by chunk of pairs (streamed in and out), keeping one path per pair."""
     env = load_env(root / params.env)
+    if params.plan.reuse == "valid" and params.smooth.keep == "shortest" and not reuse.forced():
+        prev = reuse.previous_version(root, "smooth", paths.PATHS_SMOOTH)
+        prev_in = reuse.previous_version(root, "smooth", paths.PATHS_FILTERED, section="deps")
+        if prev is not None and prev_in is not None:
+            return run_smooth_incremental(params, root, env, prev, prev_in)
+        say("smooth: reuse: no previous version in the cache; smoothing every pair")
     src = art.StreamedParquet(root / paths.PATHS_FILTERED, "raw_paths", env)
     dim = env.dimension
     n_pairs = len(pc.unique(src.columns(["pair_id"]).column("pair_id")))
@@ -120,6 +128,135 @@ def run_smooth(params: Params, root: Path = Path(".")) -> dict:
     say(f"smooth: {n_out} pairs, mean length {stats['mean_length']:.3f} "
         f"(raw {stats['mean_raw_length_of_kept']:.3f}), shortest of up to {most} restarts")
     return stats
+
+
+# ---------------------------------------------------------------------------
+# plan.reuse: valid
+
+
+class _OneTable:
+    """A table posing as a one-row-group StreamedParquet, for :func:`iter_pair_groups`."""
+
+    num_row_groups = 1
+
+    def __init__(self, table: pa.Table):
+        self.table = table
+
+    def row_group(self, _i):
+        return self.table
+
+
+def _fingerprints(table: pa.Table) -> list[bytes]:
+    return [r.to_bytes(4, "little", signed=True) + hashlib.md5(np.ascontiguousarray(st).tobytes()).digest()
+            for r, st in zip(table.column("restart").to_pylist(), art.column_paths(table, "states"))]
+
+
+def _ends_key(start, goal) -> bytes:
+    return np.asarray(start, dtype=np.float64).tobytes() + np.asarray(goal, dtype=np.float64).tobytes()
+
+
+def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in) -> dict:
+    """Smooth only the restarts the previous version has not smoothed.
+
+    A pair's previous smoothed path stands when the restart it came from is
+    still among the pair's inputs, unchanged, and the path is collision-free
+    against the new inflated obstacles; then only the pair's new restarts are
+    smoothed and the shortest wins.  Otherwise all its restarts are smoothed
+    again.  A function of (previous version, its input, the new input, env, params).
+    """
+    dim = env.dimension
+    cur, _ = art.read_table(root / paths.PATHS_FILTERED, "raw_paths", env)
+    prev_s, _ = art.read_table(prev[0], "smooth_paths", None)
+    prev_f, _ = art.read_table(prev_in[0], "raw_paths", None)
+    base_md5 = prev[1]
+    # the previous input's rows, per pair (by endpoints), and the previous result's
+    pf_pid = prev_f.column("pair_id").to_numpy()
+    pf_fp = _fingerprints(prev_f)
+    prev_rows: dict = {}
+    for pid, fp in zip(pf_pid.tolist(), pf_fp):
+        prev_rows.setdefault(pid, set()).add(fp)
+    ps_paths = art.column_paths(prev_s, "states")
+    ps_ok = reuse.paths_free(reuse.inflated_obstacles(env), ps_paths, dim)
+    ps_pid = prev_s.column("pair_id").to_numpy()
+    ps_restart = prev_s.column("restart").to_numpy()
+    ps_best_fp = {}
+    for pid, fp in zip(pf_pid.tolist(), pf_fp):
+        ps_best_fp.setdefault(pid, {})[fp[:4]] = fp
+    by_ends = {_ends_key(p[0], p[-1]): j for j, p in enumerate(ps_paths)}
+    # the current input, pair by pair
+    pid = cur.column("pair_id").to_numpy()
+    fps = _fingerprints(cur)
+    states = art.column_paths(cur, "states")
+    starts_at = np.flatnonzero(np.r_[True, pid[1:] != pid[:-1]]) if len(pid) else np.zeros(0, int)
+    bounds = list(zip(starts_at, np.r_[starts_at[1:], len(pid)]))
+    todo = np.zeros(len(pid), dtype=bool)
+    keep = {}  # current pair id -> previous smooth row it starts from
+    counts = {"pairs": len(bounds), "pairs_kept": 0, "pairs_partly": 0, "pairs_redone": 0}
+    for lo, hi in bounds:
+        p = int(pid[lo])
+        j = by_ends.get(_ends_key(states[lo][0], states[lo][-1]))
+        if j is not None and ps_ok[j]:
+            old_pid = int(ps_pid[j])
+            best_fp = ps_best_fp.get(old_pid, {}).get(int(ps_restart[j]).to_bytes(4, "little", signed=True))
+            if best_fp is not None and best_fp in fps[lo:hi]:
+                seen = prev_rows.get(old_pid, set())
+                new = [k for k in range(lo, hi) if fps[k] not in seen]
+                todo[new] = True
+                keep[p] = j
+                counts["pairs_partly" if new else "pairs_kept"] += 1
+                continue
+        todo[lo:hi] = True
+        counts["pairs_redone"] += 1
+    counts["restarts_smoothed"] = int(todo.sum())
+    counts["restarts"] = int(len(pid))
+    sub = cur.filter(pa.array(todo))
+    raw_len = dict(zip(zip(pid.tolist(), cur.column("restart").to_pylist()), cur.column("length").to_pylist()))
+    n_cand = {int(pid[lo]): int(hi - lo) for lo, hi in bounds}
+    best = {}
+    for p, j in keep.items():
+        best[p] = (int(ps_restart[j]), float(prev_s.column("length")[j].as_py()), ps_paths[j],
+                   float(prev_s.column("raw_length")[j].as_py()))
+    if len(sub):
+        jobs = _smooth_jobs(env, params, _OneTable(sub), ("resmooth", base_md5))
+        total = len(set(sub.column("pair_id").to_pylist()))
+
+        def stripped():
+            for job in jobs:
+                job.pop("raw_length")
+                yield job
+
+        for rows in run_chunks(stripped(), params.resources, "smooth", total=total):
+            for p_id, r, sm in rows:
+                arr = np.asarray(sm, dtype=float).reshape(-1, dim)
+                length = path_length(arr)
+                cur_best = best.get(p_id)
+                if (cur_best is None or (params.smooth.keep == "shortest" and length < cur_best[1])
+                        or (length == cur_best[1] and r < cur_best[0])):
+                    best[p_id] = (int(r), length, arr, raw_len[(p_id, r)])
+    ids = sorted(best)
+    table = pa.table({
+        "pair_id": pa.array(ids, pa.int64()),
+        "restart": pa.array([best[i][0] for i in ids], pa.int32()),
+        "n_candidates": pa.array([n_cand[i] for i in ids], pa.int32()),
+        "raw_length": pa.array([best[i][3] for i in ids], pa.float64()),
+        "length": pa.array([best[i][1] for i in ids], pa.float64()),
+        "start": art.points_array(np.array([best[i][2][0] for i in ids]).reshape(-1, dim)),
+        "goal": art.points_array(np.array([best[i][2][-1] for i in ids]).reshape(-1, dim)),
+        "states": art.paths_array([best[i][2] for i in ids], dim),
+    }, schema=_smooth_schema(dim))
+    derived = {"derived_from": {"path": paths.PATHS_SMOOTH, "md5": base_md5}, "reuse": counts}
+    meta = art.make_metadata("smooth_paths", "smooth",
+                             {**params.section_dict("smooth"), "planner": params.section_dict("plan")},
+                             env, params.seed, derived)
+    with art.ParquetSink(root / paths.PATHS_SMOOTH, _smooth_schema(dim), meta) as sink:
+        for lo in range(0, len(table), 8192):
+            sink.write(table.slice(lo, 8192))
+    mean = float(np.mean(table.column("length").to_numpy())) if len(table) else 0.0
+    say(f"smooth: reused {base_md5[:8]}: {counts['pairs_kept']} pairs kept as they were, "
+        f"{counts['pairs_partly']} with new restarts, {counts['pairs_redone']} smoothed again; "
+        f"{counts['restarts_smoothed']} of {counts['restarts']} restarts smoothed")
+    say(f"smooth: {len(table)} pairs, mean length {mean:.3f}")
+    return {"pairs": len(table), "mean_length": mean, **derived}
 
 
 if __name__ == "__main__":

@@ -5,12 +5,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import json
+
+import numpy as np
+
 from pipeline import artifacts as art
-from pipeline import paths
+from pipeline import paths, reuse
 from pipeline.env import load_env
 from pipeline.errors import ParamsError
 from pipeline.hashing import md5_file
-from pipeline.nets import TrainConfig, assign_pairs, train_batched
+from pipeline.nets import TrainConfig, assign_pairs, network_layout, train_batched
 from pipeline.params import Params
 from pipeline.progress import say
 from pipeline.seeds import derive_seed
@@ -61,8 +65,19 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                       patience=tp.patience, lr_decay=tp.lr_decay,
                       seed=derive_seed(params.seed, "train"), experts=tp.experts,
                       expert_nodes=2**min(tp.expert_levels, depth) - 1)
-    init = route_clusters(xn[:, tr], yo[:, tr], tp.experts, derive_seed(params.seed, "experts"))
-    model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg, init)
+    warm = None
+    if tp.reuse == "warm" and not reuse.forced():
+        warm = previous_weights(root, cfg, data.k, xn.shape[2], yo.shape[2])
+    if warm is None:
+        init = route_clusters(xn[:, tr], yo[:, tr], tp.experts, derive_seed(params.seed, "experts"))
+        model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg, init)
+    else:
+        flat, warm_md5 = warm
+        cfg.patience, cfg.patience_on_mean, cfg.lr = tp.warm_patience, True, tp.warm_lr
+        model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg,
+                                            init_flat=flat)
+        info["warm_start"] = {"derived_from": {"path": paths.MODEL_DIR, "md5": warm_md5},
+                              "patience": tp.warm_patience, "lr": tp.warm_lr}
     gate = train_gate(model, xn, yo, tr, va, cfg) if tp.experts > 1 else None
     if gate is not None:
         info["gate_accuracy"] = gate[1]
@@ -74,15 +89,51 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     art.write_json(root / paths.TRAIN_TIMING, {
         "train_seconds": info["train_seconds"], "epochs_run": info["epochs_run"],
         "steps": info["steps"], "networks": data.k, "train_pairs": len(train_ids),
+        "warm_start": info.get("warm_start"),
         "note": "wall-clock time varies run to run; it is kept out of the model card"})
-    final_val = ([curves["val"][e - 1][j] for j, e in enumerate(info["best_epochs"])]
-                 if curves["val"] else None)
+    final_val = ([curves["val"][e - 1][j] if e > 0 else info["warm_start_val"][j]
+                  for j, e in enumerate(info["best_epochs"])] if curves["val"] else None)
     experts = (f" x {tp.experts} experts (pairs won: {info['expert_pairs']})" if tp.experts > 1
                else "")
+    if warm is not None:
+        say(f"train: warm start from the previous model ({warm[1][:8]}), stopping after "
+            f"{tp.warm_patience} epochs without validation gain")
     say(f"train: {data.k} networks{experts} on {len(train_ids)} pairs ({len(val_ids)} validation, "
         f"{len(test_ids)} held out), {info['epochs_run']} epochs in {info['train_seconds']:.2f} s; "
         f"best validation epochs {info['best_epochs']}")
     return {**info, "final_val": final_val}
+
+
+def previous_weights(root: Path, cfg: TrainConfig, m: int, n_in: int, n_out: int):
+    """The previous model's parameters as one flat vector, when its networks have exactly
+    the shapes this training builds; else None (then: a cold start)."""
+    from safetensors.numpy import load as st_load
+
+    prev = reuse.previous_version(root, "train", paths.MODEL_DIR)
+    if prev is None:
+        say("train: reuse: no previous model in the cache; training from scratch")
+        return None
+    try:
+        manifest = json.loads(prev[0].read_text())
+        entry = next(e for e in manifest if e["relpath"] == Path(paths.MODEL_WEIGHTS).name)
+        blob = (prev[0].parent.parent / entry["md5"][:2] / entry["md5"][2:]).read_bytes()
+        weights = st_load(blob)
+    except (OSError, ValueError, KeyError, StopIteration):
+        say("train: reuse: the previous model is not readable from the cache; training from scratch")
+        return None
+    node, _ = network_layout(m, cfg.experts, min(m, cfg.expert_nodes or m))
+    sizes = [n_in] + [cfg.hidden_units] * cfg.hidden_layers + [n_out]
+    parts = []
+    for i, (a, b) in enumerate(zip(sizes, sizes[1:])):
+        w, bias = weights.get(f"layers.{i}.weight"), weights.get(f"layers.{i}.bias")
+        if w is None or bias is None or w.shape != (len(node), a, b) or bias.shape != (len(node), b):
+            say("train: reuse: the previous model has another shape; training from scratch")
+            return None
+        parts += [w.ravel(), bias.ravel()]
+    if f"layers.{len(sizes) - 1}.weight" in weights:
+        say("train: reuse: the previous model has another shape; training from scratch")
+        return None
+    return np.concatenate(parts), prev[1]
 
 
 if __name__ == "__main__":
