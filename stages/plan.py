@@ -329,6 +329,8 @@ def run_plan_incremental(params: Params, root: Path, env: Environment, pair_ids,
     done = {int(f.stem.split("-")[1]) for f in part.glob("chunk-*.parquet")} if part.is_dir() else set()
     if done:
         say(f"plan: resuming: {len(done)} of {n_chunks} replan chunks were planned by an earlier run")
+    elif items:  # an edit can close every corridor: say so before replanning churns
+        probe_solvable(env, params, np.asarray([it[1] for it in items]), np.asarray([it[2] for it in items]))
     part.mkdir(parents=True, exist_ok=True)
     schema = _raw_schema(dim).append(pa.field("seconds", pa.float64()))
     todo = sum(min(p.chunk_size, len(items) - c * p.chunk_size) for c in range(n_chunks) if c not in done)

@@ -162,7 +162,7 @@ def test_force_and_reuse_none_are_fresh_and_never_mixed_in_the_run_cache(edited,
     base_inc = _lock_md5(ws, "plan", "data/paths_raw.parquet")
     _edit(ws, rel, edited["moved"])
     out = ws.cli("run", "plan", check=True)
-    assert "restored from the run-cache" not in out.stdout
+    assert "Stage 'plan' restored" not in out.stdout and "Running stage 'plan'" in out.stdout
     meta = _meta(ws.file("data/paths_raw.parquet"))["extra"]
     assert meta["derived_from"]["md5"] == base_inc
     # nor a fresh request with an incremental one
@@ -182,13 +182,18 @@ def test_warm_start_trains_from_the_previous_model(tmp_path):
     assert cold["warm_start"] is None and cold["epochs_run"] == 40
     prev = _lock_md5(ws, "train", "models/lmln")
     params = yaml.safe_load(ws.file("params.yaml").read_text())
+    cold_val = json.loads(ws.file("models/lmln/card.json").read_text())["training"]["val_loss_at_best"]
     params["train"]["warm_patience"] = 2
+    params["train"]["warm_lr"] = 1e-7      # no gain to be had: it must stop after 2 epochs
     ws.file("params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     out = ws.cli("run", "train", check=True)
     warm = json.loads(ws.file("reports/train_timing.json").read_text())
     assert warm["warm_start"]["derived_from"]["md5"] == prev
     assert "warm start from the previous model" in out.stdout + out.stderr
-    assert warm["epochs_run"] < 40
+    assert warm["epochs_run"] == 2
+    # the same data: the warm start is its own first candidate, so it is no worse than before
+    warm_val = json.loads(ws.file("models/lmln/card.json").read_text())["training"]["val_loss_at_best"]
+    assert np.mean(warm_val) <= np.mean(cold_val) * (1 + 1e-6)
 
 
 def test_dvc_repro_reuses_the_version_its_lock_records(tmp_path):
