@@ -293,12 +293,26 @@ def reuse_decision(env: Environment, old_env: Environment, gain: float, restarts
     return kept, replan, counts
 
 
-def _replan_jobs(env, params: Params, items: list, base_md5: str, skip: set):
+def replan_chunks(items: list, chunk_size: int, restarts: int) -> list:
+    """Pack the pairs to replan into chunks of about ``chunk_size * restarts`` solves (a
+    replan is often one or two restarts of a pair: chunks of 32 pairs would be tiny)."""
+    chunks, cur, n = [], [], 0
+    for it in items:
+        cur.append(it)
+        n += len(it[3])
+        if n >= chunk_size * restarts:
+            chunks.append(cur)
+            cur, n = [], 0
+    if cur:
+        chunks.append(cur)
+    return chunks
+
+
+def _replan_jobs(env, params: Params, chunks: list, base_md5: str, skip: set):
     p = params.plan
-    for c, lo in enumerate(range(0, len(items), p.chunk_size)):
+    for c, chunk in enumerate(chunks):
         if c in skip:
             continue
-        chunk = items[lo:lo + p.chunk_size]
         yield {"op": plan_chunk, "env": env.canonical_json(),
                "seed": derive_seed(params.seed, "replan", base_md5, c),
                "planner": planner_kwargs(p), "restarts": p.restarts, "items": chunk, "chunk": c,
@@ -323,7 +337,8 @@ def run_plan_incremental(params: Params, root: Path, env: Environment, pair_ids,
         art.column_points(ends_t, "start"), art.column_points(ends_t, "goal"))
     items = [(int(pair_ids[i]), starts[i].tolist(), goals[i].tolist(), r)
              for i, r in enumerate(replan) if r]
-    n_chunks = -(-len(items) // p.chunk_size)
+    chunks = replan_chunks(items, p.chunk_size, p.restarts)
+    n_chunks = len(chunks)
     part = partial_dir(root, env, params, md5_file(root / paths.ENDPOINTS), base_md5)
     _discard_other_partials(part)
     done = {int(f.stem.split("-")[1]) for f in part.glob("chunk-*.parquet")} if part.is_dir() else set()
@@ -333,11 +348,11 @@ def run_plan_incremental(params: Params, root: Path, env: Environment, pair_ids,
         probe_solvable(env, params, np.asarray([it[1] for it in items]), np.asarray([it[2] for it in items]))
     part.mkdir(parents=True, exist_ok=True)
     schema = _raw_schema(dim).append(pa.field("seconds", pa.float64()))
-    todo = sum(min(p.chunk_size, len(items) - c * p.chunk_size) for c in range(n_chunks) if c not in done)
+    todo = sum(len(chunks[c]) for c in range(n_chunks) if c not in done)
     timeout = p.time_limit * p.restarts * p.chunk_size + 120
     todo_chunks = [c for c in range(n_chunks) if c not in done]
     if todo:
-        results = run_chunks(_replan_jobs(env, params, items, base_md5, done), params.resources,
+        results = run_chunks(_replan_jobs(env, params, chunks, base_md5, done), params.resources,
                              "plan", timeout=timeout, total=todo)
         for chunk, rows in zip(todo_chunks, results):
             t = _raw_rows_table(rows, dim)

@@ -56,8 +56,8 @@ def iter_pair_groups(pf: "art.StreamedParquet", max_pairs: int):
         yield carry
 
 
-def _smooth_jobs(env, params: Params, src: "art.StreamedParquet", tag=("smooth",)):
-    for c, t in enumerate(iter_pair_groups(src, params.plan.chunk_size)):
+def _smooth_jobs(env, params: Params, src: "art.StreamedParquet", tag=("smooth",), max_pairs=None):
+    for c, t in enumerate(iter_pair_groups(src, max_pairs or params.plan.chunk_size)):
         items = [(int(i), int(r), s.tolist()) for i, r, s in
                  zip(t.column("pair_id").to_numpy(), t.column("restart").to_numpy(),
                      art.column_paths(t, "states"))]
@@ -217,8 +217,12 @@ def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in) -> di
         best[p] = (int(ps_restart[j]), float(prev_s.column("length")[j].as_py()), ps_paths[j],
                    float(prev_s.column("raw_length")[j].as_py()))
     if len(sub):
-        jobs = _smooth_jobs(env, params, _OneTable(sub), ("resmooth", base_md5))
         total = len(set(sub.column("pair_id").to_pylist()))
+        # chunks of about chunk_size * restarts restarts, as a fresh run's (often one or two
+        # restarts of a pair are new: chunks of chunk_size pairs would be tiny)
+        per_pair = len(sub) / max(total, 1)
+        max_pairs = max(1, int(params.plan.chunk_size * params.plan.restarts / per_pair))
+        jobs = _smooth_jobs(env, params, _OneTable(sub), ("resmooth", base_md5), max_pairs)
 
         def stripped():
             for job in jobs:
