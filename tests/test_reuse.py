@@ -191,9 +191,11 @@ def test_warm_start_trains_from_the_previous_model(tmp_path):
     assert warm["warm_start"]["derived_from"]["md5"] == prev
     assert "warm start from the previous model" in out.stdout + out.stderr
     assert warm["epochs_run"] == 2
-    # the same data: the warm start is its own first candidate, so it is no worse than before
+    # the warm start is every network's first candidate: no network ends worse than it started
     warm_val = json.loads(ws.file("models/lmln/card.json").read_text())["training"]["val_loss_at_best"]
-    assert np.mean(warm_val) <= np.mean(cold_val) * (1 + 1e-6)
+    start = _meta(ws.file("models/lmln/learning_curves.parquet"))["extra"]["warm_start_val"]
+    assert len(start) == len(warm_val) == len(cold_val)
+    assert all(v <= s0 * (1 + 1e-6) for v, s0 in zip(warm_val, start))
 
 
 def test_dvc_repro_reuses_the_version_its_lock_records(tmp_path):
