@@ -202,7 +202,8 @@ def _previous(root: Path, env: Environment):
         return None
     meta = art.read_metadata(prev[0])
     art.check_metadata(prev[0], meta, "raw_paths", None)
-    old_env = env_from_json(meta["env"])
+    raw = meta["env"]  # the canonical JSON, parsed or not by decode_metadata
+    old_env = env_from_json(raw if isinstance(raw, str) else json.dumps(raw))
     if old_env.dimension != env.dimension or old_env.bounds != env.bounds:
         say("plan: reuse: the previous version has other bounds or dimension; planning every pair")
         return None

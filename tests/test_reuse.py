@@ -126,7 +126,7 @@ def test_status_and_diff_explain_the_incremental_version(edited):
     ws2 = type(ws)(edited["tmp"] / "copy")
     shutil.copytree(ws.path, ws2.path)
     _edit(ws2, edited["rel"], BASE)
-    status = ws2.cli("status", check=True).stdout
+    status = ws2.cli("status").stdout      # exit 1: stale
     assert "next run: incremental" in status
     ws2.cli("run", "plan", check=True)
     diff = ws2.cli("diff", check=True).stdout
@@ -171,7 +171,7 @@ def test_force_and_reuse_none_are_fresh_and_never_mixed_in_the_run_cache(edited,
     ws.file("params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     ws.cli("run", "plan", check=True)
     assert "derived_from" not in _meta(ws.file("data/paths_raw.parquet"))["extra"]
-    assert "incremental" not in ws.cli("status", check=True).stdout
+    assert "incremental" not in ws.cli("status").stdout
 
 
 def test_warm_start_trains_from_the_previous_model(tmp_path):
@@ -215,4 +215,4 @@ def test_dvc_repro_reuses_the_version_its_lock_records(tmp_path):
     meta = _meta(ws.file("data/paths_raw.parquet"))["extra"]
     assert meta["derived_from"]["md5"] == prev
     assert meta["reuse"]["solves_kept"] > 0
-    assert not {"sample", "plan"} & flagged(ws.cli("status", check=True).stdout)
+    assert not {"sample", "plan"} & flagged(ws.cli("status").stdout)
