@@ -262,7 +262,9 @@ def check_sizes(params: Params, dimension: int, source: str = "params.yaml") -> 
     target per pair, as float64 and float32 copies, plus the endpoints.
     """
     n = params.sample.n_pairs
-    networks = 2 ** params.midpoints.depth - 1
+    depth = params.midpoints.depth
+    depth = params.midpoints.max_depth if depth == "auto" else depth  # auto: at most max_depth
+    networks = (2 ** depth - 1) * params.train.experts
     per_pair = 8 * dimension * (2 + 3 * networks) * 3
     need, have = n * per_pair, available_memory()
     if have and need > have:
