@@ -205,13 +205,13 @@ def test_dvc_repro_reuses_the_version_its_lock_records(tmp_path):
 
     ws, rel = _ws(tmp_path, "dvc", BASE)
     ws.cli("run", "plan", check=True)
-    dvc(ws, "init", "--no-scm", "-q")
-    dvc(ws, "cache", "dir", ".pipeline/cache")
+    dvc(ws.path, "init", "--no-scm", "-q")
+    ws.cli("status")                             # links .pipeline/cache into DVC's cache
     prev = _lock_md5(ws, "plan", "data/paths_raw.parquet")
     moved = copy.deepcopy(BASE)
     moved["obstacles"][-1] = {"sphere": {"center": [0.55, 0.0], "radius": 0.04}}
     _edit(ws, rel, moved)
-    dvc(ws, "repro", "plan")
+    dvc(ws.path, "repro", "plan")
     meta = _meta(ws.file("data/paths_raw.parquet"))["extra"]
     assert meta["derived_from"]["md5"] == prev
     assert meta["reuse"]["solves_kept"] > 0
