@@ -91,7 +91,14 @@ def test_hash_cache_skips_unchanged_files(ws2d):
     from pipeline.dag import load_dag
     from pipeline.runner import status
 
+    import time
+
+    from pipeline.hashing import RACY_NS
+
     d = load_dag(ws2d.path)
+    # a file changed within the racy window is rehashed on purpose; wait it out so that the
+    # status below records the hash (a loaded machine can run it within 0.1 s of the write)
+    time.sleep(RACY_NS / 1e9 + 0.05)
     status(d)
     h = Hasher(ws2d.path)
     h.path(paths.ENDPOINTS)
