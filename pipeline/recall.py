@@ -80,16 +80,17 @@ class Model:
         self._gws = tuple(np.ascontiguousarray(w.transpose(0, 2, 1)) for w, _ in gate)
         self._gbs = tuple(np.ascontiguousarray(b) for _, b in gate)
         self._plan = level_plan(self.depth)
-        self._stacked = [(self._stack_level([(w[nets], b[nets][:, None, :]) for w, b in folded]),
-                          ia, ib, it) for nets, ia, ib, it in self._expert_plan()]
-        self._stacked_one = []  # per expert: its levels alone, for the gated batched plan
-        for j in range(self.experts):
-            levels = []
-            for nets, ia, ib, it in self._expert_plan():
-                own = nets.reshape(self.experts, -1)[j]
-                levels.append((self._stack_level([(w[own], b[own][:, None, :]) for w, b in folded]),
-                               ia, ib, it))
-            self._stacked_one.append(levels)
+        plan = self._expert_plan()
+
+        def stacks(pick):  # per level: the stacked matrices of the networks ``pick`` selects
+            return [(self._stack_level([(w[pick(nets)], b[pick(nets)][:, None, :])
+                                        for w, b in folded]), ia, ib, it)
+                    for nets, ia, ib, it in plan]
+
+        self._stacked = stacks(lambda nets: nets)
+        # per expert: its levels alone, for the gated batched plan
+        self._stacked_one = [stacks(lambda nets, j=j: nets.reshape(self.experts, -1)[j])
+                             for j in range(self.experts)]
         self._tls = threading.local()
         from .env import env_from_json
         from .fastpath import Obstacles
