@@ -135,6 +135,7 @@ stages:
       - pipeline/procs.py
       - pipeline/progress.py
       - pipeline/routes.py
+      - pipeline/seeds.py
       - pipeline/stage_main.py
       - stages/__init__.py
       - stages/midpoints.py
@@ -149,6 +150,7 @@ stages:
       - ${env}
       - data/midpoints.parquet
       - pipeline/artifacts.py
+      - pipeline/dataset.py
       - pipeline/env.py
       - pipeline/errors.py
       - pipeline/fastpath.py
@@ -164,6 +166,7 @@ stages:
       - pipeline/progress.py
       - pipeline/recall.py
       - pipeline/reuse.py
+      - pipeline/routes.py
       - pipeline/seeds.py
       - pipeline/stage_main.py
       - pipeline/training.py
@@ -201,6 +204,7 @@ stages:
       - pipeline/progress.py
       - pipeline/recall.py
       - pipeline/repair.py
+      - pipeline/routes.py
       - pipeline/sampling.py
       - pipeline/seeds.py
       - pipeline/smoothing.py

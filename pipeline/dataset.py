@@ -33,17 +33,29 @@ def hierarchical_points(states: np.ndarray, depth: int) -> np.ndarray:
     return point_at_fraction(states, np.arange(2**depth + 1) / 2**depth)
 
 
+ALT_COLUMNS = ("alt_input_a", "alt_input_b", "alt_target")
+
+
 def midpoint_schema(dim: int) -> pa.Schema:
+    """One row per (network, pair): its inputs and target along the pair's route, and the
+    same along each of the pair's other valid routes (``alt_*``, one point per route, in
+    the same order in every column and every network; empty where there are none)."""
     return pa.schema([("network", pa.int32()), ("level", pa.int32()), ("pair_id", pa.int64()),
                       ("input_a", art.point_type(dim)), ("input_b", art.point_type(dim)),
-                      ("target", art.point_type(dim))])
+                      ("target", art.point_type(dim))]
+                     + [(c, art.path_type(dim)) for c in ALT_COLUMNS])
 
 
-def midpoint_table(pair_ids, paths_list, depth: int, dim: int) -> pa.Table:
-    """Long table: one row per (network, pair) with its two input points and its target."""
+def midpoint_table(pair_ids, paths_list, depth: int, dim: int, alternatives=None) -> pa.Table:
+    """Long table: one row per (network, pair) with its two input points and its target;
+    ``alternatives`` (per pair, (R_i, 2^d + 1, dim) points of its other routes) fill the
+    ``alt_*`` columns."""
     m = 2**depth
     pts = np.stack([hierarchical_points(s, depth) for s in paths_list]) if paths_list else \
         np.zeros((0, m + 1, dim))
+    if alternatives is None:
+        alternatives = [np.zeros((0, m + 1, dim))] * len(pts)
+    alt = {c: [] for c in ALT_COLUMNS}
     cols = {k: [] for k in ("network", "level", "pair_id", "a", "b", "t")}
     for k, (level, fa, fb, ft) in enumerate(node_fractions(depth), start=1):
         ia, ib, it = round(fa * m), round(fb * m), round(ft * m)
@@ -53,6 +65,8 @@ def midpoint_table(pair_ids, paths_list, depth: int, dim: int) -> pa.Table:
         cols["a"].append(pts[:, ia])
         cols["b"].append(pts[:, ib])
         cols["t"].append(pts[:, it])
+        for c, idx in zip(ALT_COLUMNS, (ia, ib, it)):
+            alt[c].extend(a[:, idx] for a in alternatives)
     cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
     return pa.table({
         "network": pa.array(cat["network"], pa.int32()),
@@ -61,4 +75,5 @@ def midpoint_table(pair_ids, paths_list, depth: int, dim: int) -> pa.Table:
         "input_a": art.points_array(cat["a"].reshape(-1, dim)),
         "input_b": art.points_array(cat["b"].reshape(-1, dim)),
         "target": art.points_array(cat["t"].reshape(-1, dim)),
+        **{c: art.paths_array(alt[c], dim) for c in ALT_COLUMNS},
     }, schema=midpoint_schema(dim))

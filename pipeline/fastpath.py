@@ -383,3 +383,39 @@ def consensus_round(verts, counts, nn, low, high, box_lo, box_hi, sph_c, sph_r2,
             out[i, :m2] = short[:m2]
             out_counts[i] = m2
             source[i] = j
+
+
+@njit(cache=True, parallel=True)
+def route_alternatives(verts, counts, rows, donors, low, high, box_lo, box_hi, sph_c, sph_r2,
+                       max_ratio, out, out_counts):
+    """Each pair's other valid routes: donor j's route moved onto pair i's endpoints (its
+    interior vertices between i's start and goal), kept where it is exactly free of the
+    (inflated) obstacles and, shortcut, at most ``max_ratio`` times pair i's own length.
+    For pair ``i = rows[a]``, ``out[a, r, :out_counts[a, r]]`` is the route from
+    ``donors[a, r]``; count 0: none."""
+    _n, l_max, dim = verts.shape
+    for a in prange(rows.shape[0]):
+        i = rows[a]
+        cand = np.empty((l_max, dim))
+        short = np.empty((l_max, dim))
+        p = np.empty(dim)
+        q = np.empty(dim)
+        own = _poly_length(verts[i], counts[i])
+        for r in range(donors.shape[1]):
+            out_counts[a, r] = 0
+            j = donors[a, r]
+            if j == i:
+                continue
+            m = counts[j]
+            for c in range(dim):
+                cand[0, c] = verts[i, 0, c]
+                cand[m - 1, c] = verts[i, counts[i] - 1, c]
+            for v in range(1, m - 1):
+                cand[v] = verts[j, v]
+            if not _path_free(cand[:m], low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
+                continue
+            m2 = _shortcut(cand, m, short, low, high, box_lo, box_hi, sph_c, sph_r2, p, q)
+            if _poly_length(short, m2) > own * max_ratio:
+                continue
+            out[a, r, :m2] = short[:m2]
+            out_counts[a, r] = m2

@@ -34,6 +34,9 @@ class TrainConfig:
     experts: int = 1          # K hierarchies trained winner-takes-all (1: plain regression)
     expert_nodes: int = 0     # nodes 1..E (heap order) have K copies; deeper ones one, shared
     relax: float = 0.05       # share of each pair's weight spread over the losing experts
+    cover: float = 1.0        # with routes: a losing expert's weight on a pair (the winner's: 1)
+    repick_every: int = 5     # with routes: epochs between re-choosing each expert's routes (a
+                              # pass over every route of every pair costs R forward epochs)
     patience_on_mean: bool = False  # patience counts epochs without a 0.1% gain of the mean
                                     # validation loss (a warm start), not of any one network
 
@@ -135,7 +138,8 @@ class Adam:
         self.flat.addcdiv_(self.m, denom, value=-lr / (1 - self.b1 ** self.t))
 
 
-def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=None, init_flat=None):
+def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=None, init_flat=None,
+                  routes=None, val_routes=None):
     """Train K networks on (K, N, in) -> (K, N, out) arrays (already normalised).
 
     Returns (model, curves, info): curves holds per-epoch train and validation
@@ -148,7 +152,8 @@ def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=
     torch.set_flush_denormal(True)  # Adam's tiny second moments: denormals are slow
     try:
         with torch.no_grad():
-            return _train(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat)
+            return _train(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes,
+                          val_routes)
     finally:
         torch.set_num_threads(prev_threads)
         torch.set_flush_denormal(False)
@@ -198,6 +203,14 @@ def _weights(assign, expert, k_exp, relax):
     return w
 
 
+def _cover_weights(assign, expert, cover):
+    """(nets, N) loss weights with routes: the pair's winning expert 1, the others ``cover``
+    (each towards its own nearest valid route); shared networks 1."""
+    e = torch.as_tensor(expert)[:, None]
+    return torch.where((e >= 0) & (e != assign[None, :]), torch.tensor(float(cover)),
+                       torch.tensor(1.0)).expand(len(expert), len(assign)).clone()
+
+
 def _val_loss(model, xv, yv, expert_t, expert, k_exp):
     """Per network, the validation MSE (an expert's networks on the pairs its expert wins)."""
     sq = ((model.forward(xv) - yv) ** 2).mean(dim=2)  # (K*M, Nv)
@@ -210,11 +223,59 @@ def _val_loss(model, xv, yv, expert_t, expert, k_exp):
     return torch.where(n_won > 0, (sq * wv).sum(dim=1) / n_won.clamp(min=1.0), sq.mean(dim=1))
 
 
-def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=None):
+def _route_errors(model, xr, yr, valid, expert_t, k_exp):
+    """(K, R, N) teacher-forced error of each expert on each alternative route of each pair
+    (inf where the pair has no such route); xr, yr: (R, nets, N, .) tables of every network.
+    Only the experts' own networks run, on all routes at once."""
+    own = torch.nonzero(expert_t >= 0).flatten()
+    r, _, n, _ = xr.shape
+    x = xr[:, own].permute(1, 0, 2, 3).reshape(len(own), r * n, -1)
+    y = yr[:, own].permute(1, 0, 2, 3).reshape(len(own), r * n, -1)
+    last = model.n_layers - 1
+    for i in range(model.n_layers):
+        x = torch.baddbmm(model.params[2 * i + 1][own], x, model.params[2 * i][own])
+        if i < last:
+            x = torch.relu(x)
+    err = ((x - y) ** 2).mean(dim=2).reshape(len(own), r, n)
+    ex = expert_t[own]
+    err = torch.stack([err[ex == j].sum(dim=0) for j in range(k_exp)])  # (K, R, N)
+    return torch.where(valid[None], err, torch.full_like(err, math.inf))
+
+
+def _gather_routes(xr, pick, expert, base):
+    """Per network, each pair's rows from the route its expert picked ((K, N) indices); shared
+    networks keep ``base`` (the primary route)."""
+    out = base.clone()
+    n = base.shape[1]
+    cols = torch.arange(n)
+    for net, e in enumerate(expert):
+        if e >= 0:
+            out[net] = xr[pick[e], net, cols]
+    return out
+
+
+def _val_loss_routes(model, xvr, yvr, vvalid, expert_t, expert, k_exp, xv, yv):
+    """Per network, validation MSE on the valid route nearest each expert's recall (shared
+    networks: the primary route)."""
+    rerr = _route_errors(model, xvr, yvr, vvalid, expert_t, k_exp)
+    pick = rerr.argmin(dim=1)
+    xs, ys = _gather_routes(xvr, pick, expert, xv), _gather_routes(yvr, pick, expert, yv)
+    return ((model.forward(xs) - ys) ** 2).mean(dim=(1, 2))
+
+
+def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=None, routes=None,
+           val_routes=None):
     """x, y: (M, N, .) per-node tables; with ``cfg.experts`` K > 1 every node has K copies
     (network j * M + k), each pair is weighted towards the expert whose whole path fits it
     best (re-decided every epoch, starting from ``assign_init``): multiple-choice learning,
-    so each expert learns one consistent route instead of the average of several."""
+    so each expert learns one consistent route instead of the average of several.
+
+    With ``routes`` (x (R, M, N, in), y (R, M, N, out), valid (R, N), first pick (K, N):
+    every pair's valid routes, route 0 its own) each expert instead learns, on *every*
+    pair, the valid route nearest its own recall (re-decided every epoch): a complete
+    planner that keeps to one route wherever that route stays valid, so that where the
+    pair's own route switches, some expert does not.  Shared deeper networks learn the
+    pairs' own routes.  ``val_routes`` (x, y, valid) judge the experts the same way."""
     k_exp = cfg.experts
     m, n, n_in = x_train.shape
     n_out = y_train.shape[2]
@@ -236,6 +297,22 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=None
     assign = (torch.as_tensor(assign_init, dtype=torch.int64) if assign_init is not None
               else torch.zeros(n, dtype=torch.int64))
     w = _weights(assign, expert, k_exp, cfg.relax)
+    multi = routes is not None and k_exp > 1
+    if multi:  # every expert learns, on every pair, the valid route nearest its own recall
+        xr = torch.as_tensor(routes[0][:, node], dtype=torch.float32)
+        yr = torch.as_tensor(routes[1][:, node], dtype=torch.float32)
+        valid = torch.as_tensor(routes[2])
+        pick = torch.as_tensor(routes[3], dtype=torch.int64)  # (K, N) first choice per expert
+        if init_flat is not None:  # a warm start: each expert's nearest route by its own weights
+            pick = _route_errors(model, xr, yr, valid, expert_t, k_exp).argmin(dim=1)
+        xt0, yt0 = xt, yt
+        xt, yt = _gather_routes(xr, pick, expert, xt0), _gather_routes(yr, pick, expert, yt0)
+        w = _cover_weights(torch.as_tensor(assign_init if assign_init is not None
+                                           else np.zeros(n), dtype=torch.int64), expert, cfg.cover)
+        if has_val and val_routes is not None:
+            xvr = torch.as_tensor(val_routes[0][:, node], dtype=torch.float32)
+            yvr = torch.as_tensor(val_routes[1][:, node], dtype=torch.float32)
+            vvalid = torch.as_tensor(val_routes[2])
     opt = Adam(model.flat, model.grad, cfg.lr)
     steps_per_epoch = max(1, math.ceil(n / cfg.batch_size))
     total_steps = steps_per_epoch * cfg.max_epochs
@@ -266,13 +343,23 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=None
             lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total_steps)) if cfg.lr_decay else None
             opt.step(lr)
             step += 1
-        if k_exp > 1:  # winner takes all, decided on the expert's whole part of the path
+        if multi:
+            if (epoch + 1) % max(1, cfg.repick_every) == 0 or epoch + 1 == cfg.max_epochs:
+                rerr = _route_errors(model, xr, yr, valid, expert_t, k_exp)
+                best, pick = rerr.min(dim=1)
+                xt, yt = _gather_routes(xr, pick, expert, xt0), _gather_routes(yr, pick, expert, yt0)
+                assign = best.argmin(dim=0)  # the expert nearest any valid route of the pair
+                w = _cover_weights(assign, expert, cfg.cover)
+        elif k_exp > 1:  # winner takes all, decided on the expert's whole part of the path
             assign = _pair_errors(model, xt, yt, expert_t, k_exp).argmin(dim=0)
             w = _weights(assign, expert, k_exp, cfg.relax)
         curves["epoch"].append(epoch + 1)
         curves["train"].append((train_sum / w.sum(dim=1)).tolist())
         if has_val:
-            val = _val_loss(model, xv, yv, expert_t, expert, k_exp)
+            if multi and val_routes is not None:
+                val = _val_loss_routes(model, xvr, yvr, vvalid, expert_t, expert, k_exp, xv, yv)
+            else:
+                val = _val_loss(model, xv, yv, expert_t, expert, k_exp)
             curves["val"].append(val.tolist())
             better = val < best_val
             if cfg.patience_on_mean:

@@ -81,6 +81,12 @@ class MidpointParams:
     consensus_rounds: int = spec(10, kind=int, lo=0, hi=100,
                                  doc="rounds of route sharing between neighbouring pairs; 0: off")
     neighbours: int = spec(12, kind=int, lo=1, hi=256, doc="pairs whose routes each pair tries")
+    alternatives: int = spec(15, kind=int, lo=0, hi=64,
+                             doc="other valid routes kept per pair for the experts; 0: off")
+    alternative_ratio: float = spec(1.3, kind=float, lo=1.0, hi=10.0,
+                                    doc="... at most this many times the pair's own length")
+    route_clusters: int = spec(16, kind=int, lo=0, hi=256,
+                               doc="... tried from one typical pair of each of N route clusters")
 
 
 @dataclass(frozen=True)

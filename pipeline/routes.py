@@ -12,6 +12,16 @@ here drew (bench/suite.py):
   spreads to every pair it serves, and the path becomes a consistent function of
   the endpoints except where routes truly tie.  On a forest of discs this took the
   network's collision-free rate from 73% to 94% (depth 4, same network).
+* :func:`alternative_routes`: where routes tie (a block passed on any of its sides,
+  a grid of pillars), one route per pair is still a discontinuous function of the
+  endpoints, and a network that must follow it cuts through the obstacle at every
+  switch.  Each pair also gets its *other* valid routes, the routes of its nearest
+  neighbours and of one typical pair per route cluster moved onto its endpoints
+  (checked exactly, at most ``ratio`` times its own length); the experts of the
+  train stage each learn, on every pair, the valid route nearest their own recall,
+  so each one follows one route wherever it stays valid and switches only where it
+  must, and the experts' switches fall in different places.  On the 3D block this
+  took the network from 74% to 100% collision-free (bench/suite.py).
 * :func:`choose_depth`: the smallest depth whose 2^d + 1 arc-length points, joined
   by chords, stay clear of the obstacles (grown by a safety clearance, since a
   network never recalls them exactly) for a target share of the dataset's paths.
@@ -23,8 +33,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .dataset import hierarchical_points
-from .fastpath import Obstacles, consensus_round, knn
+from .dataset import hierarchical_points, node_fractions
+from .fastpath import Obstacles, consensus_round, knn, route_alternatives
 
 MIN_GAIN = 1e-3  # a route is adopted only if it shortens the path by more than 0.1%
 
@@ -103,3 +113,88 @@ def choose_depth(env, paths: list, target: float, max_depth: int, clearance: flo
         if rates[d] >= target:
             return d, rates
     return max_depth, rates
+
+
+def kmeans(feats: np.ndarray, k: int, seed: int, iters: int = 30) -> np.ndarray:
+    """Labels (n,) of a seeded k-means (k-means++ seeding) of the rows of ``feats``."""
+    n = len(feats)
+    if k <= 1 or n == 0:
+        return np.zeros(n, dtype=np.int64)
+    rng = np.random.default_rng(seed)
+    centres = [feats[rng.integers(n)]]
+    for _ in range(1, k):
+        d2 = np.min([((feats - c) ** 2).sum(1) for c in centres], axis=0)
+        total = d2.sum()
+        centres.append(feats[rng.choice(n, p=d2 / total)] if total > 0 else feats[rng.integers(n)])
+    centres = np.array(centres)
+    label = np.zeros(n, dtype=np.int64)
+    for _ in range(iters):
+        label = ((feats[:, None, :] - centres[None]) ** 2).sum(2).argmin(1)
+        for j in range(k):
+            if (label == j).any():
+                centres[j] = feats[label == j].mean(0)
+    return label.astype(np.int64)
+
+
+def bend_features(points: np.ndarray, depth: int) -> np.ndarray:
+    """(n, 2^d + 1, dim) points -> (n, (2^d - 1) dim): how far each node's point lies from
+    the middle of its two inputs, i.e. which way the path bends where."""
+    m = 2**depth
+    out = []
+    for _level, fa, fb, ft in node_fractions(depth):
+        out.append(points[:, round(ft * m)] - (points[:, round(fa * m)] + points[:, round(fb * m)]) / 2)
+    return np.concatenate(out, axis=1) if out else np.zeros((len(points), 0))
+
+
+def alternative_routes(env, routes: list, depth: int, neighbours: int, donors: int, ratio: float,
+                       max_alternatives: int, seed: int, chunk: int = 4096):
+    """Each pair's other valid routes at the model's 2^d + 1 points: (list of (R_i, 2^d + 1,
+    dim) arrays, stats); see the module docstring.  Donors: the ``neighbours`` nearest
+    pairs and the most typical pair of each of ``donors`` route clusters.  Routes whose
+    points lie within 10% of the half-width of one already kept are the same route.
+    Deterministic: a function of the routes, the environment, the params and the seed."""
+    n = len(routes)
+    dim = env.dimension
+    m = 2**depth + 1
+    empty = [np.zeros((0, m, dim)) for _ in range(n)]
+    stats = {"pairs_with_alternatives": 0, "mean_alternatives": 0.0, "max_alternatives": 0}
+    if n < 2 or max_alternatives == 0:
+        return empty, stats
+    verts, counts = _ragged(routes, dim)
+    low, high = np.asarray(env.bounds.low), np.asarray(env.bounds.high)
+    half = (high - low) / 2
+    ends = verts[np.arange(n), counts - 1]
+    feats = np.hstack([(verts[:, 0] - low) / (high - low), (ends - low) / (high - low)])
+    nn = knn(np.ascontiguousarray(feats), neighbours)
+    primary = np.stack([hierarchical_points(p, depth) for p in routes])
+    bends = bend_features(primary / half, depth)
+    label = kmeans(bends, min(donors, n), seed)
+    typical = []
+    for c in range(int(label.max()) + 1):
+        idx = np.flatnonzero(label == c)
+        if len(idx):
+            typical.append(idx[((bends[idx] - bends[idx].mean(0)) ** 2).sum(1).argmin()])
+    obs = _obstacles(env, env.inflation)
+    out = []
+    for lo in range(0, n, chunk):
+        hi = min(n, lo + chunk)
+        rows = np.arange(lo, hi)
+        donor = np.ascontiguousarray(np.hstack([nn[lo:hi], np.tile(typical, (hi - lo, 1))]))
+        cand = np.zeros((hi - lo, donor.shape[1], verts.shape[1], dim))
+        cc = np.zeros((hi - lo, donor.shape[1]), dtype=np.int64)
+        route_alternatives(verts, counts, rows, donor, *obs.args(), ratio, cand, cc)
+        for a, i in enumerate(rows):
+            kept = [primary[i]]
+            for r in range(donor.shape[1]):
+                if cc[a, r] == 0 or len(kept) > max_alternatives:
+                    continue
+                hp = hierarchical_points(cand[a, r, :cc[a, r]], depth)
+                if all(np.abs((hp - k) / half).max() > 0.1 for k in kept):
+                    kept.append(hp)
+            out.append(np.stack(kept[1:]) if len(kept) > 1 else empty[i])
+    counts_alt = np.array([len(a) for a in out])
+    stats = {"pairs_with_alternatives": int((counts_alt > 0).sum()),
+             "mean_alternatives": float(counts_alt.mean()), "max_alternatives": int(counts_alt.max()),
+             "donor_clusters": len(typical), "neighbours": int(nn.shape[1]), "ratio": ratio}
+    return out, stats
+

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from . import artifacts as art
 from . import paths
@@ -50,6 +51,34 @@ class MidpointData:
         b = art.column_points(table, "input_b")[order].reshape(self.k, n, dim)
         self.x = np.concatenate([a, b], axis=2)
         self.y = art.column_points(table, "target")[order].reshape(self.k, n, dim)
+        # the pairs' other valid routes: alt_x (R, K, n, 2 dim), alt_y (R, K, n, dim), alt_valid (R, n)
+        self.alt_x = np.zeros((0, self.k, n, 2 * dim))
+        self.alt_y = np.zeros((0, self.k, n, dim))
+        self.alt_valid = np.zeros((0, n), dtype=bool)
+        if "alt_target" in table.column_names and len(table):
+            self._read_alternatives(table, order, n, dim)
+
+    def _read_alternatives(self, table, order, n, dim):
+        from .dataset import ALT_COLUMNS
+
+        cols = [table.column(c).combine_chunks().take(pa.array(order)) for c in ALT_COLUMNS]
+        counts = pc.list_value_length(cols[0]).to_numpy(zero_copy_only=False).reshape(self.k, n)
+        r = int(counts.max()) if counts.size else 0
+        if r == 0:
+            return
+        if (counts != counts[:1]).any():
+            raise ValueError("midpoint table: a pair has different numbers of other routes in "
+                             "different networks")
+        valid = np.arange(r)[:, None] < counts[0][None, :]  # (R, n)
+        flat = [c.flatten().flatten().to_numpy(zero_copy_only=False).reshape(-1, dim) for c in cols]
+        out = []
+        for f in flat:
+            full = np.zeros((self.k, n, r, dim))
+            full[np.broadcast_to(valid.T[None], (self.k, n, r))] = f
+            out.append(full.transpose(2, 0, 1, 3))
+        self.alt_x = np.concatenate([out[0], out[1]], axis=3)
+        self.alt_y = out[2]
+        self.alt_valid = valid
 
     def rows(self, ids: np.ndarray) -> np.ndarray:
         return np.searchsorted(self.pair_ids, ids)
@@ -62,24 +91,38 @@ def route_clusters(x: np.ndarray, y: np.ndarray, k: int, seed: int, iters: int =
     two inputs (normalised: (M, N, 2 dim) inputs, (M, N, dim) targets), i.e. by which
     way the path bends where; k-means (k-means++ seeding, seeded) groups the pairs.
     """
+    from .routes import kmeans
+
     n = x.shape[1]
-    if k <= 1 or n == 0:
-        return np.zeros(n, dtype=np.int64)
     dim = y.shape[2]
     feats = (y - (x[..., :dim] + x[..., dim:]) / 2).transpose(1, 0, 2).reshape(n, -1)
-    rng = np.random.default_rng(seed)
-    centres = [feats[rng.integers(n)]]
-    for _ in range(1, k):
-        d2 = np.min([((feats - c) ** 2).sum(1) for c in centres], axis=0)
-        total = d2.sum()
-        centres.append(feats[rng.choice(n, p=d2 / total)] if total > 0 else feats[rng.integers(n)])
-    centres = np.array(centres)
-    for _ in range(iters):
-        label = ((feats[:, None, :] - centres[None]) ** 2).sum(2).argmin(1)
-        for j in range(k):
-            if (label == j).any():
-                centres[j] = feats[label == j].mean(0)
-    return label.astype(np.int64)
+    return kmeans(feats, k, seed, iters)
+
+
+def route_tables(data: "MidpointData", env: Environment, scale: np.ndarray):
+    """Every route of every pair as training tables, route 0 the pair's own:
+    (x (R, M, n, 2 dim) normalised inputs, y (R, M, n, dim) offset targets in units of
+    ``scale``, valid (R, n))."""
+    dim = env.dimension
+    xr = normalise_inputs(np.concatenate([data.x[None], data.alt_x]), env)
+    yr = normalise(np.concatenate([data.y[None], data.alt_y]), env)
+    yr = (yr - (xr[..., :dim] + xr[..., dim:]) / 2) / scale[None, :, None, None]
+    valid = np.concatenate([np.ones((1, data.x.shape[1]), dtype=bool), data.alt_valid])
+    return xr, yr, valid
+
+
+def first_routes(yr: np.ndarray, valid: np.ndarray, label: np.ndarray, rows: np.ndarray,
+                 k: int) -> np.ndarray:
+    """(K, n): the route each expert starts from, per pair: the valid route nearest the mean
+    bend of the training pairs whose own route fell in that expert's cluster (``label``,
+    per training row ``rows``), so that the experts start on different routes."""
+    r, _m, n, _d = yr.shape
+    feats = yr.transpose(0, 2, 1, 3).reshape(r, n, -1)
+    own = feats[0, rows]
+    centres = np.stack([own[label == j].mean(0) if (label == j).any() else own[0] for j in range(k)])
+    d = ((feats[:, None] - centres[None, :, None]) ** 2).sum(-1)  # (R, K, n)
+    d = np.where(valid[:, None, :], d, np.inf)
+    return d.argmin(0)
 
 
 def offset_targets(xn: np.ndarray, yn: np.ndarray, rows: np.ndarray):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401  (pa.compute)
 
 from .errors import ArtifactError
 
@@ -28,6 +29,10 @@ COLUMNS = {
     "midpoints": {"network": pa.int32(), "level": pa.int32(), "pair_id": pa.int64(),
                   "input_a": POINT, "input_b": POINT, "target": POINT},
 }
+
+# columns a file of that kind may hold (older files lack them): the midpoint table's other
+# valid routes of each pair (train's experts learn them; without them, one route per pair)
+OPTIONAL = {"midpoints": {"alt_input_a": PATH, "alt_input_b": PATH, "alt_target": PATH}}
 
 
 def _type(spec, dim: int) -> pa.DataType:
@@ -80,8 +85,9 @@ def validate(path, table: pa.Table, kind: str, dim: int, meta: dict) -> None:
     if kind not in COLUMNS:
         raise ArtifactError(f"{path}: holds '{kind}' data, which is not a dataset a stage can take "
                             f"as its output; importable kinds: {sorted(COLUMNS)}")
-    want = COLUMNS[kind]
+    want = dict(COLUMNS[kind])
     have = {f.name: f.type for f in table.schema}
+    want.update({c: t for c, t in OPTIONAL.get(kind, {}).items() if c in have})
     for name, spec in want.items():
         typ = _type(spec, dim)
         if name not in have:
@@ -97,12 +103,28 @@ def validate(path, table: pa.Table, kind: str, dim: int, meta: dict) -> None:
         raise ArtifactError(f"{path}: has no rows; a stage never writes an empty {kind} file")
     for name in want:
         _check_finite(path, name, table.column(name))
+    for name in OPTIONAL.get(kind, {}):
+        if name in have:
+            _check_finite(path, name, table.column(name))
     if kind == "midpoints":
         _check_midpoint_rows(path, table, meta)
+        alts = [c for c in OPTIONAL["midpoints"] if c in have]
+        if alts:
+            if len(alts) != 3:
+                raise ArtifactError(f"{path}: has {', '.join(alts)} but not all of "
+                                    f"{', '.join(OPTIONAL['midpoints'])}")
+            lens = [pa.compute.list_value_length(table.column(c)).to_numpy(zero_copy_only=False)
+                    for c in alts]
+            bad = (lens[0] != lens[1]) | (lens[0] != lens[2])
+            if bad.any():
+                raise ArtifactError(f"{path}: row {_first(bad)}: alt_input_a, alt_input_b and "
+                                    f"alt_target hold different numbers of routes")
 
 
 def _check_midpoint_rows(path, table: pa.Table, meta: dict) -> None:
     depth = (meta.get("params") or {}).get("depth") if isinstance(meta.get("params"), dict) else None
+    if depth == "auto" and isinstance(meta.get("extra"), dict):  # the depth auto chose
+        depth = meta["extra"].get("depth")
     if isinstance(depth, bool) or not isinstance(depth, int) or not 1 <= depth <= 16:
         raise ArtifactError(f"{path}: its metadata names no midpoint depth (lmln.params.depth)")
     k = 2 ** depth - 1

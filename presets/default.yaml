@@ -1,4 +1,4 @@
-# Preset 'default': the pipeline's defaults (consistent shared routes, depth chosen from the data, 4 experts).
+# Preset 'default': the pipeline's defaults (consistent shared routes, depth chosen from the data, 8 experts on every pair's valid routes).
 # Apply with `pipeline preset default`; it keeps your `env:` line.
 # The active environment: change this one line to plan in another one.
 env: data/envs/paper2d.yaml
@@ -32,6 +32,9 @@ midpoints:
   clearance: 0.5       # ... by half the inflation, so that a near miss of the network still clears
   consensus_rounds: 10 # neighbouring pairs share routes: one route per region of endpoints
   neighbours: 12
+  alternatives: 15     # other valid routes kept per pair (neighbours' and typical routes moved onto it)
+  alternative_ratio: 1.3  # ... at most 1.3 x the pair's own length; the experts learn one each
+  route_clusters: 16   # ... typical routes taken from 16 clusters of the dataset's routes
 
 train:
   n_test: 100
@@ -40,11 +43,11 @@ train:
   hidden_units: 30
   batch_size: 50
   lr: 0.002
-  max_epochs: 100
+  max_epochs: 300
   patience: 0
   lr_decay: true       # cosine decay to max_epochs
-  experts: 4           # K hierarchies trained winner-takes-all; recall keeps the shortest clear path
-  expert_levels: 3     # ... each with its own top 3 levels (where routes part); deeper ones shared
+  experts: 8           # K hierarchies, each on its own one of every pair's valid routes; recall tries them
+  expert_levels: 2     # ... each with its own top 2 levels (where routes part); deeper ones shared
 
 evaluate:
   planner: RRT

@@ -29,6 +29,7 @@ smooth:
 midpoints:
   depth: 2             # N1, N2, N3: 5-point paths
   consensus_rounds: 0  # each pair keeps its own RRT path
+  alternatives: 0      # one route per pair
 
 train:
   n_test: 100

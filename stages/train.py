@@ -19,17 +19,46 @@ from pipeline.params import Params
 from pipeline.progress import say
 from pipeline.seeds import derive_seed
 from pipeline.stage_main import stage_main
-from pipeline.training import (MidpointData, normalise, normalise_inputs, offset_targets,
-                               route_clusters, save_model, split_pairs)
+from pipeline.training import (MidpointData, first_routes, normalise, normalise_inputs,
+                               offset_targets, route_clusters, route_tables, save_model, split_pairs)
 
 
-def train_gate(model, xn, yo, tr, va, cfg):
-    """A small classifier from (start, goal) to the expert that wins the pair, so that recall
-    tries that expert first: (BatchedMLP of one network, {"train": acc, "val": acc})."""
-    import numpy as np
+def gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals):
+    """Per pair: the expert whose *recalled* path (not teacher-forced) is the shortest of
+    the experts' exactly collision-free paths, which is what recall should try first;
+    where none is free, the expert that fits the pair's own route best."""
+    import json as _json
 
+    from pipeline.recall import Model
+
+    labels = assign_pairs(model, xn[:, rows], yo[:, rows], cfg)
+    if not len(rows):
+        return labels
+    node, _ = network_layout(2**depth - 1, cfg.experts, cfg.expert_nodes)
+    bare = Model(depth=depth, dim=env.dimension, low=np.asarray(env.bounds.low, float),
+                 high=np.asarray(env.bounds.high, float), layers=model.numpy_layers(), card={},
+                 env_json=_json.dumps(env.to_json()), experts=cfg.experts,
+                 expert_nodes=cfg.expert_nodes, out_scale=np.asarray(scale, np.float32)[node])
+    cand = bare.candidates(starts[rows], goals[rows])  # (n, K, 2^d + 1, dim)
+    n, k = cand.shape[:2]
+    flat = cand.reshape(n * k, *cand.shape[2:]).astype(np.float64)
+    free = bare.obstacles.paths_free(flat).reshape(n, k)
+    length = np.linalg.norm(np.diff(flat, axis=1), axis=2).sum(axis=1).reshape(n, k)
+    best = np.where(free, length, np.inf).argmin(axis=1)
+    return np.where(free.any(axis=1), best, labels)
+
+
+def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, starts=None,
+               goals=None):
+    """A small classifier from (start, goal) to the expert recall should try first (the one
+    whose recalled path is the shortest clear one, :func:`gate_labels`): (BatchedMLP of one
+    network, {"train": acc, "val": acc})."""
     k = cfg.experts
-    labels = [assign_pairs(model, xn[:, rows], yo[:, rows], cfg) for rows in (tr, va)]
+    if env is None:
+        labels = [assign_pairs(model, xn[:, rows], yo[:, rows], cfg) for rows in (tr, va)]
+    else:
+        labels = [gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals)
+                  for rows in (tr, va)]
     onehot = [np.eye(k, dtype=np.float32)[lab][None] for lab in labels]
     gcfg = TrainConfig(hidden_layers=2, hidden_units=32, batch_size=cfg.batch_size, lr=cfg.lr,
                        max_epochs=cfg.max_epochs, patience=cfg.patience, lr_decay=cfg.lr_decay,
@@ -68,17 +97,26 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     warm = None
     if tp.reuse == "warm" and not reuse.forced():
         warm = previous_weights(root, cfg, data.k, xn.shape[2], yo.shape[2])
+    routes = val_routes = None
+    init = route_clusters(xn[:, tr], yo[:, tr], tp.experts, derive_seed(params.seed, "experts"))
+    if tp.experts > 1 and data.alt_x.shape[0]:  # the pairs' other valid routes, for the experts
+        xr, yr, vr = route_tables(data, env, scale)
+        pick = first_routes(yr, vr, init, tr, tp.experts)  # a warm start re-picks from its model
+        routes = (xr[:, :, tr], yr[:, :, tr], vr[:, tr], pick[:, tr])
+        val_routes = (xr[:, :, va], yr[:, :, va], vr[:, va])
     if warm is None:
-        init = route_clusters(xn[:, tr], yo[:, tr], tp.experts, derive_seed(params.seed, "experts"))
-        model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg, init)
+        model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg, init,
+                                            routes=routes, val_routes=val_routes)
     else:
         flat, warm_md5 = warm
         cfg.patience, cfg.patience_on_mean, cfg.lr = tp.warm_patience, True, tp.warm_lr
         model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg,
-                                            init_flat=flat)
+                                            init_flat=flat, routes=routes, val_routes=val_routes)
         info["warm_start"] = {"derived_from": {"path": paths.MODEL_DIR, "md5": warm_md5},
                               "patience": tp.warm_patience, "lr": tp.warm_lr}
-    gate = train_gate(model, xn, yo, tr, va, cfg) if tp.experts > 1 else None
+    dim = env.dimension
+    gate = (train_gate(model, xn, yo, tr, va, cfg, env, depth, scale, data.x[0, :, :dim],
+                       data.x[0, :, dim:]) if tp.experts > 1 else None)
     if gate is not None:
         info["gate_accuracy"] = gate[1]
     with art.atomic_dir(root / paths.MODEL_DIR) as model_dir:  # the whole folder, or nothing

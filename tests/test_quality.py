@@ -211,3 +211,103 @@ def test_batched_gated_plan_matches_one_query_at_a_time(ws2d):
         p, ok = model.plan_one(s[i], g[i])
         assert ok == verified[i] and np.allclose(p, out[i], atol=1e-4)
     assert np.array_equal(verified, ~collides(out.astype(float), model.env))
+
+
+class TestAlternativeRoutes:
+    """Every pair's other valid routes, and experts that each learn one route on every pair."""
+
+    def _paths(self, n=80, seed=2):
+        rng = np.random.default_rng(seed)
+        starts = np.c_[rng.uniform(-1.0, -0.8, n), rng.uniform(-0.2, 0.2, n)]
+        goals = np.c_[rng.uniform(0.8, 1.0, n), rng.uniform(-0.2, 0.2, n)]
+        sides = np.where(np.arange(n) < n // 2, 1, -1)  # one half above the block, one below
+        return [_detour(s, g, side) for s, g, side in zip(starts, goals, sides)], sides
+
+    def test_each_pair_gets_the_other_side_checked_and_bounded(self):
+        from pipeline.dataset import hierarchical_points
+        from pipeline.routes import alternative_routes
+
+        env = parse_env(copy.deepcopy(BLOCK))
+        paths_, sides = self._paths()
+        alts, stats = alternative_routes(env, paths_, depth=3, neighbours=6, donors=4, ratio=1.3,
+                                         max_alternatives=5, seed=0)
+        assert stats["pairs_with_alternatives"] == len(paths_)
+        infl = Obstacles(type("E", (), {"dimension": 2, "obstacles": env.inflated(),
+                                        "bounds": env.bounds})())
+        for p, side, a in zip(paths_, sides, alts):
+            own = hierarchical_points(p, 3)
+            assert a.shape[1:] == own.shape and len(a) <= 5
+            assert np.allclose(a[:, 0], p[0]) and np.allclose(a[:, -1], p[-1])  # its own endpoints
+            # the other side is among them, and nothing is a copy of its own route
+            assert (np.sign(a[:, 4, 1]) == -side).any()
+            assert (np.abs(a - own).max(axis=(1, 2)) > 0.1).all()
+            lengths = np.linalg.norm(np.diff(a, axis=1), axis=2).sum(axis=1)
+            assert (lengths <= 1.3 * path_length(p) + 1e-9).all()
+            assert infl.paths_free(a).all()  # these points lie on exactly checked paths
+        again, _ = alternative_routes(env, paths_, 3, 6, 4, 1.3, 5, 0)
+        assert all(np.array_equal(x, y) for x, y in zip(alts, again))  # deterministic
+        none, _ = alternative_routes(env, paths_, 3, 6, 4, 1.3, 0, 0)
+        assert all(len(x) == 0 for x in none)
+
+    def test_table_round_trip(self):
+        from pipeline.dataset import midpoint_table
+        from pipeline.routes import alternative_routes
+        from pipeline.training import MidpointData
+
+        env = parse_env(copy.deepcopy(BLOCK))
+        paths_, _ = self._paths(30)
+        alts, _ = alternative_routes(env, paths_, 2, 4, 3, 1.3, 3, 0)
+        alts[3] = alts[3][:0]  # a pair without other routes
+        ids = np.arange(100, 130)[::-1]  # not in sorted order
+        data = MidpointData(midpoint_table(ids, paths_, 2, 2, alts), 2)
+        r = max(len(a) for a in alts)
+        assert data.alt_x.shape == (r, 3, 30, 4) and data.alt_y.shape == (r, 3, 30, 2)
+        for row, pid in enumerate(data.pair_ids):
+            a = alts[list(ids).index(pid)]
+            assert data.alt_valid[:, row].sum() == len(a)
+            # network 1: the midpoint of each route from its start and goal
+            assert np.allclose(data.alt_y[:len(a), 0, row], a[:, 2])
+            assert np.allclose(data.alt_x[:len(a), 0, row], np.c_[a[:, 0], a[:, 4]])
+        plain = MidpointData(midpoint_table(ids, paths_, 2, 2), 2)
+        assert plain.alt_x.shape[0] == 0 and np.array_equal(plain.y, data.y)
+
+    def test_each_expert_alone_plans_every_pair(self):
+        """With every pair's two routes given, each of two experts learns one side on all
+        pairs (a complete planner), even though each pair's own route is a coin toss."""
+        from pipeline.training import first_routes
+
+        from pipeline.dataset import hierarchical_points, node_fractions
+
+        rng = np.random.default_rng(1)
+        depth, n, m_pts = 2, 300, 4
+        env = parse_env(copy.deepcopy(BLOCK))
+        s = np.c_[rng.uniform(-1.0, -0.8, n), rng.uniform(-0.2, 0.2, n)]
+        g = np.c_[rng.uniform(0.8, 1.0, n), rng.uniform(-0.2, 0.2, n)]
+        side = rng.choice([-1, 1], n)  # each pair's own route: a coin toss
+        pts = [np.stack([hierarchical_points(_detour(a, b, sd * flip), depth)
+                         for a, b, sd in zip(s, g, side)]) for flip in (1, -1)]
+        nodes = node_fractions(depth)
+        xr = np.stack([np.stack([np.c_[p[:, round(fa * m_pts)], p[:, round(fb * m_pts)]]
+                                 for _l, fa, fb, _t in nodes]) for p in pts])
+        yr = np.stack([np.stack([p[:, round(ft * m_pts)] for *_x, ft in nodes]) for p in pts])
+        rows = np.arange(n)
+        _, scale = offset_targets(xr[0], yr[0], rows)
+        yo_r = (yr - (xr[..., :2] + xr[..., 2:]) / 2) / scale[None, :, None, None]
+        valid = np.ones((2, n), dtype=bool)
+        init = route_clusters(xr[0], yo_r[0], 2, 0)
+        pick = first_routes(yo_r, valid, init, rows, 2)
+        cfg = TrainConfig(hidden_layers=2, hidden_units=24, batch_size=30, lr=3e-3, max_epochs=100,
+                          lr_decay=True, seed=4, experts=2)
+        model, _c, info = train_batched(xr[0], yo_r[0], xr[0][:, :0], yo_r[0][:, :0], cfg, init,
+                                        routes=(xr, yo_r, valid, pick))
+        node, _ = network_layout(3, 2, info["expert_nodes"])
+        m = Model(depth, 2, np.full(2, -1.0), np.full(2, 1.0), model.numpy_layers(), card={},
+                  env_json=json.dumps(env.to_json()), experts=2,
+                  expert_nodes=info["expert_nodes"], out_scale=scale[node])
+        q_s = np.c_[rng.uniform(-1.0, -0.8, 200), rng.uniform(-0.2, 0.2, 200)]
+        q_g = np.c_[rng.uniform(0.8, 1.0, 200), rng.uniform(-0.2, 0.2, 200)]
+        cand = m.candidates(q_s, q_g)  # (n, 2, 5, 2)
+        free = ~collides(cand.reshape(-1, 5, 2).astype(float), env).reshape(200, 2)
+        assert free.mean(axis=0).min() > 0.9  # each expert alone answers nearly every query
+        mid_side = np.sign(cand[:, :, 2, 1]).mean(axis=0)
+        assert mid_side.min() < -0.9 and mid_side.max() > 0.9  # one above, one below
