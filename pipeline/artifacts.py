@@ -258,7 +258,15 @@ def write_table(target, table: pa.Table, metadata: dict) -> None:
 def read_metadata(path) -> dict:
     p = Path(path)
     try:
-        return decode_metadata(pq.read_schema(p).metadata)
+        raw = pq.read_metadata(p).metadata  # the footer's key-values, ARROW:schema included
+        meta = decode_metadata(raw)
+        # Parquet checksums pages, not the footer: a damaged key there can hide the stored
+        # Arrow schema, and the columns then read back as other types (lists, not points).
+        # Every file this pipeline writes stores it.
+        if "schema_version" in meta and b"ARROW:schema" not in raw:
+            raise ArtifactError(f"{p}: its footer is damaged (the stored Arrow schema is gone); "
+                                f"the file is corrupted: rerun the stage that makes it")
+        return meta
     except FileNotFoundError:
         raise ArtifactError(f"{p}: not found; run the stage that makes it first "
                             f"(`pipeline run all`)") from None

@@ -245,6 +245,17 @@ def test_fuzzed_parquet_files_raise_artifact_error_and_write_nothing(done, tmp_p
     assert sorted(p.name for p in tmp_path.iterdir()) == listing
 
 
+def test_a_damaged_footer_key_that_hides_the_arrow_schema_is_refused(done, tmp_path):
+    """Parquet checksums pages, not the footer: with the ARROW:schema key's name damaged
+    the columns read back as plain lists.  Found by the fuzz test above (one byte set to 0)."""
+    blob = bytearray((done / paths.PATHS_SMOOTH).read_bytes())
+    blob[blob.index(b"ARROW:schema")] = 0
+    target = tmp_path / "damaged.parquet"
+    target.write_bytes(bytes(blob))
+    with pytest.raises(ArtifactError, match="footer is damaged"):
+        art.read_table(target, "smooth_paths")
+
+
 # -- faults ----------------------------------------------------------------------------------
 
 DETERMINISTIC = [paths.ENDPOINTS, paths.PATHS_RAW, paths.PATHS_FILTERED, paths.PATHS_SMOOTH,
