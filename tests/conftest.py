@@ -107,14 +107,77 @@ def wait_for(pred, timeout: float = 120, step: float = 0.02) -> bool:
     return False
 
 
-def make_workspace(tmp_path: Path) -> Workspace:
+def make_workspace(tmp_path: Path, kernels: bool = True) -> Workspace:
+    """A fresh copy of the project in ``tmp_path/ws``.  With ``kernels`` it also holds the
+    numba kernels that a first run of the pipeline compiled (see :func:`finished_run`),
+    as a user's checkout does after its first run; the bytes of every artefact are the same,
+    a tiny `pipeline run all` takes a third of the time (numba compiles for a minute)."""
     ws = tmp_path / "ws"
     ws.mkdir()
     for name in ("pipeline", "stages"):
         shutil.copytree(ROOT / name, ws / name, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / "dvc.yaml", ws / "dvc.yaml")
     shutil.copytree(ROOT / "data" / "envs", ws / "data" / "envs")
+    if kernels:
+        _copy_kernels(finished_run().path, ws)
     return Workspace(ws)
+
+
+# -- one finished run per session ---------------------------------------------------------
+
+_SESSION: dict = {}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _session_tmp(tmp_path_factory):
+    _SESSION["factory"] = tmp_path_factory
+    yield
+
+
+def _kernel_files(ws: Path) -> list[Path]:
+    return [f for name in ("pipeline", "stages") if (ws / name / "__pycache__").is_dir()
+            for f in (ws / name / "__pycache__").iterdir() if f.suffix in (".nbi", ".nbc")]
+
+
+def _copy_kernels(src: Path, dst: Path) -> None:
+    """numba's on-disk cache (``cache=True``) sits in ``__pycache__`` beside the source and is
+    keyed by the source file's mtime and size, which copytree keeps: a copy of the code can
+    use the compiled kernels of another copy, and recompiles any file it edits."""
+    for f in _kernel_files(src):
+        rel = f.relative_to(src)
+        (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, dst / rel)
+
+
+class FinishedRun(Workspace):
+    """A workspace after one complete `pipeline run all`; ``proc`` is that run.
+    Shared: read it, or copy it with :meth:`copy_to` before changing anything."""
+
+    proc: subprocess.CompletedProcess
+
+    def copy_to(self, dst: Path) -> Workspace:
+        shutil.copytree(self.path, dst, symlinks=True)
+        return Workspace(dst)
+
+
+def finished_run() -> FinishedRun:
+    """The session's one `pipeline run all` on TINY_2D with TINY_PARAMS, made on first use
+    (a real cold run, numba compiling); later workspaces get its compiled kernels."""
+    if "finished" not in _SESSION:
+        factory = _SESSION.get("factory")
+        base = factory.mktemp("finished") if factory else Path(__import__("tempfile").mkdtemp())
+        ws = make_workspace(base, kernels=False)
+        ws.write_params(ws.write_env(TINY_2D))
+        run = FinishedRun(ws.path)
+        run.proc = ws.cli("run", "all", check=True)
+        _SESSION["finished"] = run
+    return _SESSION["finished"]
+
+
+@pytest.fixture
+def finished() -> FinishedRun:
+    """The session's finished TINY_2D run (read-only: copy it before writing)."""
+    return finished_run()
 
 
 @pytest.fixture

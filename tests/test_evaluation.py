@@ -86,9 +86,13 @@ def test_mcap_messages_validate_against_their_schema(tmp_path):
 
 
 @pytest.mark.parametrize("fixture", ["ws2d", "ws3d"])
-def test_run_all_end_to_end(request, fixture):
-    ws = request.getfixturevalue(fixture)
-    proc = ws.cli("run", "all", check=True)
+def test_run_all_end_to_end(request, fixture, tmp_path):
+    if fixture == "ws2d":  # the session's run all on ws2d's problem: the same run, made once
+        run = request.getfixturevalue("finished")
+        ws, proc = run.copy_to(tmp_path / "copy"), run.proc
+    else:
+        ws = request.getfixturevalue(fixture)
+        proc = ws.cli("run", "all", check=True)
     assert "nanobind" not in proc.stderr and "Traceback" not in proc.stderr  # no noise at exit
     for stage in ("sample", "plan", "filter", "smooth", "midpoints", "train", "evaluate"):
         assert f"Running stage '{stage}'" in proc.stdout
@@ -135,17 +139,18 @@ def test_run_all_end_to_end(request, fixture):
     assert len(path) == 5 and len(path[0]) == len(env["start_region"]["low"])
 
 
-def test_training_is_reproducible_through_the_cli(ws2d):
-    ws2d.cli("run", "train", check=True)
+def test_training_is_reproducible_through_the_cli(finished, tmp_path):
+    ws2d = finished.copy_to(tmp_path / "copy")
     first = ws2d.file(paths.MODEL_WEIGHTS).read_bytes()
     card = ws2d.file(paths.MODEL_CARD).read_bytes()
-    ws2d.cli("run", "train", "--single", check=True)
+    out = ws2d.cli("run", "train", "--single", "--force", check=True).stdout  # trained again
+    assert "Running stage 'train' (forced)" in out
     assert ws2d.file(paths.MODEL_WEIGHTS).read_bytes() == first
     assert ws2d.file(paths.MODEL_CARD).read_bytes() == card
 
 
-def test_recall_rejects_points_outside_or_in_obstacles(ws2d):
-    ws2d.cli("run", "train", check=True)
+def test_recall_rejects_points_outside_or_in_obstacles(finished, tmp_path):
+    ws2d = finished.copy_to(tmp_path / "copy")  # a trained model
     out = ws2d.cli("recall", "--start", "-3,0.8", "--goal", "0.8,-0.8")
     assert out.returncode == 2 and "outside the bounds" in out.stderr and "Traceback" not in out.stderr
     out = ws2d.cli("recall", "--start", "-0.2,-0.2", "--goal", "0.8,-0.8")

@@ -18,7 +18,7 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from conftest import PIPELINE, TINY_2D, make_workspace
+from conftest import PIPELINE, TINY_2D, make_workspace, wait_for
 from pipeline import artifacts as art, paths
 from pipeline.errors import ArtifactError
 
@@ -34,14 +34,10 @@ def snapshot(ws) -> dict:
     return out
 
 
-@pytest.fixture(scope="module")
-def done(tmp_path_factory):
-    """A tiny workspace after a complete `pipeline run all`, copied per test."""
-    base = tmp_path_factory.mktemp("done")
-    ws = make_workspace(base)
-    ws.write_params(ws.write_env(TINY_2D))
-    ws.cli("run", "all", check=True)
-    return ws.path
+@pytest.fixture
+def done(finished):
+    """A tiny workspace after a complete `pipeline run all` (the session's), copied per test."""
+    return finished.path
 
 
 @pytest.fixture

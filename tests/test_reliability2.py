@@ -86,13 +86,10 @@ def assert_clean_failure(proc, code, *needles):
         assert n in proc.stderr, (n, proc.stderr)
 
 
-@pytest.fixture(scope="module")
-def done(tmp_path_factory):
-    """A tiny workspace after a complete `pipeline run all`, copied per test."""
-    ws = make_workspace(tmp_path_factory.mktemp("done2"))
-    ws.write_params(ws.write_env(TINY_2D))
-    ws.cli("run", "all", check=True)
-    return ws.path
+@pytest.fixture
+def done(finished):
+    """A tiny workspace after a complete `pipeline run all` (the session's), copied per test."""
+    return finished.path
 
 
 @pytest.fixture
