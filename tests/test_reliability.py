@@ -416,10 +416,14 @@ def test_ctrl_c_prints_one_line_and_exits_130(ws):
     ws.write_params("data/envs/tiny2d.yaml", sample={"n_pairs": 400}, plan={"restarts": 4})
     proc = subprocess.Popen([*PIPELINE, "run", "all"], cwd=ws.path, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
-    time.sleep(3)
+    # mid-plan, whatever the load: a finished chunk, not a fixed sleep (a sleep could land
+    # before the runner had installed its handlers, or after the stage had finished)
+    chunks = ws.file(".pipeline/partial/plan")
+    assert wait_for(lambda: chunks.is_dir() and any(chunks.glob("*/chunk-*.parquet")), timeout=120)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130
+    assert proc.returncode == 130, err
     assert err.strip().splitlines()[-1].startswith("interrupted:"), err
     assert sum(ln.startswith("interrupted") for ln in err.splitlines()) == 1, err  # one message
     for noise in ("Traceback", "warning", "error"):
