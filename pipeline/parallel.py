@@ -43,13 +43,27 @@ def _project_root() -> str:
 _FORK_CTX = None
 
 
+def _main_module() -> str | None:
+    """The import name of the main module when it was run as ``python -m NAME`` (every
+    stage is), else None."""
+    name = getattr(getattr(sys.modules.get("__main__"), "__spec__", None), "name", None)
+    if not name or name == "__main__" or name.endswith(".__main__"):
+        return None
+    return name
+
+
 def _fork_context():
     global _FORK_CTX
     if _FORK_CTX is None:
         import multiprocessing as mp
 
         ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["pipeline.worker_preload"])
+        # Each forked child runs the main module again (multiprocessing does, as
+        # __mp_main__); for `python -m stages.plan` that imported pyarrow and numba afresh
+        # in every chunk's process, about 0.5 s of CPU a chunk.  Imported once in the
+        # server, the children find those modules loaded and the rerun costs milliseconds.
+        main = _main_module()
+        ctx.set_forkserver_preload(["pipeline.worker_preload"] + ([main] if main else []))
         _FORK_CTX = ctx
     return _FORK_CTX
 

@@ -16,6 +16,14 @@ import signal  # noqa: E402
 
 from .procs import die_with_parent  # noqa: E402
 
+import warnings  # noqa: E402
+
+# The server also imports the stage's main module (pipeline.parallel); each child runs that
+# module once more as __mp_main__, as multiprocessing always does, and runpy then warns that
+# it is imported already.  The rerun is what it always was; only its imports are now cached.
+warnings.filterwarnings("ignore", message=r".* found in sys\.modules after import of package",
+                        category=RuntimeWarning)
+
 signal.signal(signal.SIGINT, signal.SIG_IGN)
 SERVER_PID = os.getpid()  # the fork server's pid, as its forked children see it
 die_with_parent(signal.SIGKILL)  # the stage process's death ends the fork server at once
