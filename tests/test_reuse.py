@@ -5,14 +5,17 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import shutil
+import signal
+import subprocess
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from conftest import TINY_2D, make_workspace
+from conftest import PIPELINE, TINY_2D, Workspace, make_workspace, wait_for
 from pipeline import artifacts as art
 from pipeline import reuse
 from pipeline.env import parse_env
@@ -216,3 +219,51 @@ def test_dvc_repro_reuses_the_version_its_lock_records(tmp_path):
     assert meta["derived_from"]["md5"] == prev
     assert meta["reuse"]["solves_kept"] > 0
     assert not {"sample", "plan"} & flagged(ws.cli("status").stdout)
+
+
+# a disc across the corridor above the central box: a good share of the solves collide
+BLOCKER = {"sphere": {"center": [0.5, 0.05], "radius": 0.12}}
+
+
+def _replan_chunks(ws):
+    base = ws.file(".pipeline/partial/plan")
+    return list(base.glob("*/chunk-*.parquet")) if base.is_dir() else []
+
+
+def test_killed_incremental_plan_resumes_to_the_bytes_of_an_uninterrupted_run(tmp_path):
+    """SIGKILL mid-replan, rerun: the same bytes as an uninterrupted incremental run, which
+    ran with one worker where the killed and resumed runs had two."""
+    (tmp_path / "killed").mkdir()
+    ws = make_workspace(tmp_path / "killed")
+    rel = ws.write_env(BASE, "edit")
+    ws.write_params(rel, sample={"n_pairs": 240}, plan={"reuse": "valid", "restarts": 4})
+    ws.cli("run", "plan", check=True)
+    one = Workspace(tmp_path / "one")
+    shutil.copytree(ws.path, one.path, symlinks=True)
+    params = yaml.safe_load(one.file("params.yaml").read_text())
+    params["resources"]["n_jobs"] = 1
+    one.file("params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    edited = copy.deepcopy(BASE)
+    edited["obstacles"][-1] = BLOCKER
+    for w in (ws, one):
+        _edit(w, rel, edited)
+    one.cli("run", "plan", check=True)
+    want = one.file("data/paths_raw.parquet").read_bytes()
+    report = json.loads(one.file("reports/plan_timing.json").read_text())
+    n_chunks = report["chunks"]
+    assert n_chunks >= 8, report["reuse"]  # enough replan chunks to stop in the middle
+    assert report["reuse"]["solves_kept"] > 0
+
+    proc = subprocess.Popen([*PIPELINE, "run", "plan"], cwd=ws.path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    assert wait_for(lambda: len(_replan_chunks(ws)) >= 2, timeout=120)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finished = len(_replan_chunks(ws))
+    assert 2 <= finished < n_chunks, finished
+    assert _meta(ws.file("data/paths_raw.parquet"))["extra"].get("derived_from") is None  # the base
+    out = ws.cli("run", "plan", check=True)
+    assert f"plan: resuming: {finished} of {n_chunks} replan chunks" in out.stderr, out.stderr
+    assert "plan: reused" in out.stderr
+    assert ws.file("data/paths_raw.parquet").read_bytes() == want
+    assert not _replan_chunks(ws)
