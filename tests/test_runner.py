@@ -137,8 +137,8 @@ def test_obstacle_edit_then_revert_restores_from_the_run_cache(ws2d):
     assert "artefacts: unchanged" in same
 
 
-def test_diff_of_params_metrics_and_two_files(ws2d, tmp_path):
-    ws2d.cli("run", "all", check=True)
+def test_diff_of_params_metrics_and_two_files(finished, tmp_path):
+    ws2d = finished.copy_to(tmp_path / "copy")  # after one `run all`
     keep = tmp_path / "old.parquet"
     keep.write_bytes(ws2d.file(paths.PATHS_SMOOTH).read_bytes())
     params = yaml.safe_load(ws2d.file("params.yaml").read_text())
@@ -154,10 +154,9 @@ def test_diff_of_params_metrics_and_two_files(ws2d, tmp_path):
     assert bad.returncode != 0 and "no recorded run 'run:99'" in bad.stderr
 
 
-def test_import_a_shared_dataset(ws2d, tmp_path):
-    ws2d.cli("run", "midpoints", check=True)
-    shared = tmp_path / "shared.parquet"
-    shared.write_bytes(ws2d.file(paths.MIDPOINTS).read_bytes())
+def test_import_a_shared_dataset(finished, tmp_path):
+    shared = tmp_path / "shared.parquet"  # a dataset someone made with TINY_2D's params
+    shared.write_bytes(finished.file(paths.MIDPOINTS).read_bytes())
     from conftest import make_workspace
     (tmp_path / "other").mkdir()
     other = make_workspace(tmp_path / "other")
