@@ -253,7 +253,20 @@ def _mid(table, name):
     return art.column_points(table, name)
 
 
+def _extra_alternative(table):
+    """Row 0 gets one route more in alt_target than in alt_input_a / alt_input_b."""
+    from pipeline import artifacts as art
+
+    alts = [np.asarray(r, dtype=float).reshape(-1, 2) for r in table.column("alt_target").to_pylist()]
+    alts[0] = np.vstack([alts[0], np.zeros((1, 2))])
+    i = table.column_names.index("alt_target")
+    return table.set_column(i, table.schema.field(i), art.paths_array(alts, 2))
+
+
 IMPORT_CASES = {
+    "routes of different counts": (_extra_alternative, "row 0: alt_input_a, alt_input_b and alt_target"),
+    "one alternative column alone": (lambda t: t.drop_columns(["alt_input_a", "alt_input_b"]),
+                                     "but not all of"),
     "3-D points under 2-D metadata": (
         lambda t: _points(t, "target", np.hstack([_mid(t, "target"), np.zeros((t.num_rows, 1))])),
         "column 'target' has type"),
@@ -276,6 +289,15 @@ def test_import_refuses_bad_data_naming_column_and_row(ws, tmp_path, case):
     before = snapshot(ws)
     assert_clean_failure(ws.cli("import", str(bad)), 6, "bad.parquet", needle)
     assert snapshot(ws) == before
+
+
+def test_import_of_a_file_without_alternative_routes(ws, tmp_path):
+    """Midpoint files from before the alt_* columns still import, and train on them."""
+    old = _rewrite(ws.file(paths.MIDPOINTS), tmp_path / "old.parquet",
+                   lambda t: t.drop_columns(["alt_input_a", "alt_input_b", "alt_target"]))
+    ws.cli("import", str(old), check=True)
+    ws.cli("run", "train", "--single", check=True)
+    assert ws.file(paths.MODEL_CARD).is_file()
 
 
 # ---------------------------------------------------------------------------------------------
