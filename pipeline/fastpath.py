@@ -347,6 +347,19 @@ def _shortcut(v, n, out, low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
     return m
 
 
+@njit(cache=True, nogil=True)
+def _moved_route(verts, counts, i, j, cand):
+    """Pair j's route moved onto pair i's endpoints (j's interior vertices between i's start
+    and goal), written into ``cand``; returns its vertex count."""
+    m = counts[j]
+    for c in range(verts.shape[2]):
+        cand[0, c] = verts[i, 0, c]
+        cand[m - 1, c] = verts[i, counts[i] - 1, c]
+    for v in range(1, m - 1):
+        cand[v] = verts[j, v]
+    return m
+
+
 @njit(cache=True, parallel=True)
 def consensus_round(verts, counts, nn, low, high, box_lo, box_hi, sph_c, sph_r2, out, out_counts,
                     source, min_gain):
@@ -366,12 +379,7 @@ def consensus_round(verts, counts, nn, low, high, box_lo, box_hi, sph_c, sph_r2,
         source[i] = -1
         for r in range(nn.shape[1]):
             j = nn[i, r]
-            m = counts[j]
-            for c in range(dim):
-                cand[0, c] = verts[i, 0, c]
-                cand[m - 1, c] = verts[i, counts[i] - 1, c]
-            for a in range(1, m - 1):
-                cand[a] = verts[j, a]
+            m = _moved_route(verts, counts, i, j, cand)
             if _poly_length(cand, m) >= best_len * (1.0 - min_gain):
                 continue
             if not _path_free(cand[:m], low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
@@ -403,15 +411,9 @@ def route_alternatives(verts, counts, rows, donors, low, high, box_lo, box_hi, s
         own = _poly_length(verts[i], counts[i])
         for r in range(donors.shape[1]):
             out_counts[a, r] = 0
-            j = donors[a, r]
-            if j == i:
+            if donors[a, r] == i:
                 continue
-            m = counts[j]
-            for c in range(dim):
-                cand[0, c] = verts[i, 0, c]
-                cand[m - 1, c] = verts[i, counts[i] - 1, c]
-            for v in range(1, m - 1):
-                cand[v] = verts[j, v]
+            m = _moved_route(verts, counts, i, donors[a, r], cand)
             if not _path_free(cand[:m], low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
                 continue
             m2 = _shortcut(cand, m, short, low, high, box_lo, box_hi, sph_c, sph_r2, p, q)
