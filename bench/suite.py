@@ -1,6 +1,8 @@
 """Quality on layouts nobody drew: the whole pipeline on a generated suite.
 
-    python bench/suite.py [--only NAME ...] [--extra 400] [--out reports/suite.md]
+    python bench/suite.py [--only NAME ...] [--extra 400] [--out reports/suite.md] [--keep DIR]
+    python bench/suite.py --retime DIR    # rerun only evaluate in kept workspaces
+
 
 For each layout of ``pipeline.layouts.SUITE`` (seeded: rooms, walls, forests,
 pillars, symmetric blocks in 2D, 3D and 4D) and the three shipped ones, a fresh
@@ -11,11 +13,18 @@ all` as a user would.  One row per layout: dimension, the depth chosen, the
 ceiling (oracle), raw and repaired collision-free rates, median length ratio,
 the median time to a verified path against RRT + smoothing on the same queries,
 the training time.  The last line is the rows as JSON.
+
+``--keep DIR`` keeps the workspaces; ``--retime DIR`` reruns only the evaluate
+stage in each kept workspace (`pipeline run evaluate --single --force`): the
+rates come out the same (evaluate is deterministic), the wall-clock figures are
+measured again, for when the first run shared the machine.  Training seconds
+stay those of the first run.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import re
 import shutil
@@ -33,8 +42,10 @@ from pipeline.layouts import SUITE, write_layout  # noqa: E402
 SHIPPED = ("paper2d", "paper3d", "ambiguous2d")
 
 
-def run_case(name: str, env_file: Path, base: Path, extra: int) -> dict:
+def run_case(name: str, env_file: Path, base: Path, extra: int, retime: bool = False) -> dict:
     ws = base / name
+    if retime:
+        return _finish(name, ws, env_file, ["run", "evaluate", "--single", "--force"])
     ws.mkdir()
     for d in ("pipeline", "stages"):
         shutil.copytree(ROOT / d, ws / d, ignore=shutil.ignore_patterns("__pycache__"))
@@ -45,8 +56,15 @@ def run_case(name: str, env_file: Path, base: Path, extra: int) -> dict:
     text = re.sub(r"^env:.*$", f"env: data/envs/{name}.yaml", text, count=1, flags=re.MULTILINE)
     text = re.sub(r"^(  extra_queries:) *\d+", rf"\g<1> {extra}", text, count=1, flags=re.MULTILINE)
     (ws / "params.yaml").write_text(text)
+    return _finish(name, ws, env_file, ["run", "all"])
+
+
+def _finish(name: str, ws: Path, env_file: Path, args: list) -> dict:
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", "all"], cwd=ws,
+    train_s = None
+    if (ws / "reports" / "train_timing.json").is_file():
+        train_s = json.loads((ws / "reports" / "train_timing.json").read_text())["train_seconds"]
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=ws,
                           capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
@@ -61,7 +79,8 @@ def run_case(name: str, env_file: Path, base: Path, extra: int) -> dict:
             "repaired": m["collision_free_rate_repaired"], "length_ratio": m["path_length_ratio_median"],
             "verified_us": m["verified_us_per_path"], "verified_p95_us": m["verified_us_p95"],
             "rrt_us": m["rrt_ms_per_path_median"] * 1e3, "speedup": m["speedup_verified_vs_rrt"],
-            "batch_paths_per_s": m["recall_batch_paths_per_s"], "train_s": m["train_seconds"],
+            "batch_paths_per_s": m["recall_batch_paths_per_s"],
+            "train_s": train_s if args[1] == "evaluate" and train_s is not None else m["train_seconds"],
             "failures": m["failure_reasons"], "pipeline_s": wall}
 
 
@@ -90,10 +109,15 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", help="only these layouts (names as in the table)")
     ap.add_argument("--extra", type=int, default=400, help="fresh queries beside the 100 test pairs")
     ap.add_argument("--out", default="reports/suite.md")
+    ap.add_argument("--keep", help="keep the workspaces in this folder (new or empty)")
+    ap.add_argument("--retime", help="rerun only evaluate in the workspaces kept in this folder")
     args = ap.parse_args()
     rows = []
-    with tempfile.TemporaryDirectory(prefix="lmln-suite-") as tmp:
+    keep = args.retime or args.keep
+    with (contextlib.nullcontext(keep) if keep else
+          tempfile.TemporaryDirectory(prefix="lmln-suite-")) as tmp:
         base = Path(tmp)
+        base.mkdir(parents=True, exist_ok=True)
         cases = []
         for family, dim, seed in SUITE:
             name = f"{family}{dim}d-s{seed}"
@@ -103,7 +127,9 @@ def main() -> None:
             if args.only and name not in args.only:
                 continue
             t0 = time.perf_counter()
-            rows.append(run_case(name, env_file, base, args.extra))
+            if args.retime and not (base / name).is_dir():
+                continue
+            rows.append(run_case(name, env_file, base, args.extra, retime=bool(args.retime)))
             print(f"{name}: done in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     text = table(rows)
     print(text)
