@@ -325,7 +325,10 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=None
     since_best = 0
     best_mean = math.inf
     if init_flat is not None and has_val:  # the warm start itself is the first candidate (epoch 0)
-        best_val = _val_loss(model, xv, yv, expert_t, expert, k_exp)
+        if multi and val_routes is not None:  # judged as every later epoch is
+            best_val = _val_loss_routes(model, xvr, yvr, vvalid, expert_t, expert, k_exp, xv, yv)
+        else:
+            best_val = _val_loss(model, xv, yv, expert_t, expert, k_exp)
         best_mean = float(best_val.mean())
         warm_val = best_val.tolist()
     step = 0
