@@ -3,13 +3,25 @@
 (`pipeline run all --force`) of the same edit, both starting from the same finished run.
 
     python bench/obstacle_edit.py [--pairs 10000] [--out reports/obstacle_edit.md]
+                                  [--edits added moved removed] [--workdir DIR]
+                                  [--no-cold-same-data]
 
 The base environment is paper2d with one small extra disc X; the edits are
 (a) added: a second small disc, (b) moved: X moved, (c) removed: X removed.
-Each edit copies the finished base workspace twice (its cache and dvc.lock
-included) and runs both there, one after the other, so load on the machine
-touches both alike.  Prints a table and, as its last line, one JSON object
-with keys added, moved and removed.
+The base run is computed once; each edit copies the finished base workspace
+twice (its cache and dvc.lock included) and runs both there, one after the
+other, so load on the machine touches both alike, then deletes the copies.
+Warm against cold training: after the incremental run, its dataset is also
+trained from scratch (`pipeline run train --single --force`), so both start-ups
+are judged on the same data and validation pairs; the fresh run's own training
+is a cold start too, but on the fresh dataset, whose validation loss differs.
+
+An edit that fails is recorded with its error and the others still run.
+After every edit the results so far are written to ``--out`` (the table) and
+beside it as ``.json``, so a run cut short keeps what it finished.  With
+``--workdir DIR`` the base run is kept in DIR/base and reused by a later call
+with the same ``--pairs`` (e.g. to redo one edit).  Prints a table and, as its
+last line, one JSON object with keys added, moved and removed.
 """
 
 from __future__ import annotations
@@ -37,15 +49,20 @@ EDITS = {
 }
 
 
-def _cli(ws: Path, *args) -> float:
+class RunFailed(RuntimeError):
+    pass
+
+
+def _cli(ws: Path, *args, log: str = "run.log") -> float:
     t0 = time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=ws,
                           capture_output=True, text=True)
     secs = time.monotonic() - t0
+    (ws / log).write_text(proc.stdout + proc.stderr)
     if proc.returncode != 0:
-        raise SystemExit(f"pipeline {' '.join(args)} failed in {ws}:\n{proc.stdout[-3000:]}\n"
-                         f"{proc.stderr[-3000:]}")
-    (ws / "run.log").write_text(proc.stdout + proc.stderr)
+        why = next((ln for ln in proc.stderr.splitlines() if ln.startswith("error:")), "")
+        raise RunFailed(f"pipeline {' '.join(args)} failed ({proc.returncode}) {why}\nin {ws}:\n"
+                        f"{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
     return secs
 
 
@@ -112,9 +129,18 @@ def _val_curve(ws: Path):
     return np.minimum.accumulate(grid, axis=0).mean(axis=1)
 
 
-def run_edit(base: Path, tmp: Path, name: str) -> dict:
+def _stage_seconds(ws: Path) -> dict:
+    """Per stage, the runner's "Stage 'x' done in N s" of the last run."""
+    import re
+
+    text = (ws / "run.log").read_text()
+    return {m[1]: float(m[2]) for m in re.finditer(r"Stage '(\w+)' done in ([0-9.]+) s", text)}
+
+
+def run_edit(base: Path, tmp: Path, name: str, cold_same_data: bool = True) -> dict:
     inc, fresh = tmp / f"{name}-incremental", tmp / f"{name}-fresh"
     for ws in (inc, fresh):
+        shutil.rmtree(ws, ignore_errors=True)
         shutil.copytree(base, ws, symlinks=True)
         _edit(ws, name)
     inc_s = _cli(inc, "run", "all")
@@ -124,12 +150,10 @@ def run_edit(base: Path, tmp: Path, name: str) -> dict:
     t_inc, t_fresh = _json(inc, "reports/train_timing.json"), _json(fresh, "reports/train_timing.json")
     li, lf = _smooth_lengths(inc), _smooth_lengths(fresh)
     common = sorted(set(li) & set(lf))
-    ratio = float(np.median([li[k] / lf[k] for k in common])) if common else float("nan")
-    cold, warm = _val_curve(fresh), _val_curve(inc)
-    target = float(cold[-1])
-    reach = np.flatnonzero(warm <= target * (1 + 1e-9))
-    cold_reach = int(np.flatnonzero(cold <= target * (1 + 1e-9))[0])
-    return {
+    per_pair = np.array([li[k] / lf[k] for k in common]) if common else np.zeros(0)
+    ratio = float(np.median(per_pair)) if common else float("nan")
+    warm, fresh_curve = _val_curve(inc), _val_curve(fresh)
+    out = {
         "incremental_s": round(inc_s, 1), "fresh_s": round(fresh_s, 1),
         "time_ratio": round(inc_s / fresh_s, 3),
         "replanned_fraction": round(plan["reuse"]["replanned_fraction"], 4) if "reuse" in plan else 1.0,
@@ -138,59 +162,131 @@ def run_edit(base: Path, tmp: Path, name: str) -> dict:
         "length_ratio_incremental": round(m_inc["path_length_ratio_median"], 4),
         "length_ratio_fresh": round(m_fresh["path_length_ratio_median"], 4),
         "dataset_length_ratio_median": round(ratio, 5),
+        # what the freed-space rule may miss: pairs whose fresh path is > 1% shorter
+        "pairs_fresh_shorter_1pct": round(float(np.mean(per_pair > 1.01)), 4) if common else None,
+        "pairs_incremental_shorter_1pct": round(float(np.mean(per_pair < 1 / 1.01)), 4) if common else None,
+        "stage_s_incremental": _stage_seconds(inc), "stage_s_fresh": _stage_seconds(fresh),
         "train_warm": {"epochs": t_inc["epochs_run"], "seconds": round(t_inc["train_seconds"], 2),
                        "warm_start": bool(t_inc.get("warm_start")),
-                       "epochs_to_cold_val": int(reach[0]) if len(reach) else None,
-                       "final_val": round(float(warm[-1]), 6)},
-        "train_cold": {"epochs": t_fresh["epochs_run"], "seconds": round(t_fresh["train_seconds"], 2),
-                       "epochs_to_own_final_val": cold_reach, "final_val": round(target, 6)},
+                       "start_val": round(float(warm[0]), 6), "final_val": round(float(warm[-1]), 6)},
+        # the fresh run's training: a cold start, but on the fresh run's own dataset
+        "train_fresh": {"epochs": t_fresh["epochs_run"], "seconds": round(t_fresh["train_seconds"], 2),
+                        "final_val": round(float(fresh_curve[-1]), 6),
+                        "warm_epochs_to_it": _reach(warm, fresh_curve[-1])},
     }
+    if cold_same_data:  # the like-for-like cold start: the incremental dataset, trained afresh
+        _cli(inc, "run", "train", "--single", "--force", log="cold_train.log")
+        t_cold, cold = _json(inc, "reports/train_timing.json"), _val_curve(inc)
+        out["train_cold"] = {"epochs": t_cold["epochs_run"], "seconds": round(t_cold["train_seconds"], 2),
+                             "final_val": round(float(cold[-1]), 6),
+                             "epochs_to_own_final_val": _reach(cold, cold[-1]),
+                             "warm_epochs_to_it": _reach(warm, cold[-1])}
+    return out
+
+
+def _reach(curve, target) -> int | None:
+    """The first epoch (0: the warm start itself) at which ``curve`` is at or below ``target``."""
+    hit = np.flatnonzero(curve <= float(target) * (1 + 1e-9))
+    return int(hit[0]) if len(hit) else None
 
 
 def table(results: dict, pairs: int) -> str:
-    lines = [f"| edit ({pairs} pairs) | incremental s | fresh s | ratio | solves replanned | "
-             "raw collision-free inc / fresh | length ratio inc / fresh | dataset length inc/fresh "
-             "(median) | train epochs warm / cold | warm epochs to cold's val loss |",
+    lines = [f"| edit ({pairs:,} pairs) | incremental s | fresh s | ratio | solves replanned | "
+             "raw collision-free inc / fresh | length ratio inc / fresh | dataset length inc / fresh "
+             "(median per pair) | train warm / cold, same data: epochs (s) | warm epochs to cold's "
+             "final val loss, of cold's |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
+        if "error" in r:
+            lines.append(f"| {name} | failed: {r['error'].splitlines()[0][:120]} |" + " |" * 8)
+            continue
+        w, c = r["train_warm"], r.get("train_cold")
+        train = (f"{w['epochs']} ({w['seconds']:.0f} s) / {c['epochs']} ({c['seconds']:.0f} s)" if c
+                 else f"{w['epochs']} ({w['seconds']:.0f} s) / not run")
+        reach = (f"{_fmt(c['warm_epochs_to_it'])} of {_fmt(c['epochs_to_own_final_val'])}" if c
+                 else "")
         lines.append(
-            f"| {name} | {r['incremental_s']:.1f} | {r['fresh_s']:.1f} | {r['time_ratio']:.2f} | "
-            f"{100 * r['replanned_fraction']:.1f}% | {100 * r['raw_incremental']:.0f}% / "
-            f"{100 * r['raw_fresh']:.0f}% | {r['length_ratio_incremental']:.3f} / "
-            f"{r['length_ratio_fresh']:.3f} | {r['dataset_length_ratio_median']:.4f} | "
-            f"{r['train_warm']['epochs']} / {r['train_cold']['epochs']} | "
-            f"{r['train_warm']['epochs_to_cold_val']} |")
+            f"| {name} | {r['incremental_s']:.0f} | {r['fresh_s']:.0f} | {100 * r['time_ratio']:.0f}% | "
+            f"{100 * r['replanned_fraction']:.1f}% | {100 * r['raw_incremental']:.1f}% / "
+            f"{100 * r['raw_fresh']:.1f}% | {r['length_ratio_incremental']:.3f} / "
+            f"{r['length_ratio_fresh']:.3f} | {r['dataset_length_ratio_median']:.4f} | {train} | {reach} |")
     return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    return "not reached" if v is None else str(v)
+
+
+KEYS = ("incremental_s", "fresh_s", "replanned_fraction", "raw_incremental", "raw_fresh")
+
+
+def summary(results: dict) -> dict:
+    """The last line: per edit the five keys scripts read (None for an edit that failed),
+    plus everything measured under ``details``."""
+    return {k: {key: v.get(key) for key in KEYS} | {"details": v} for k, v in results.items()}
+
+
+def _save(results: dict, pairs: int, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(table(results, pairs) + "\n")
+    out.with_suffix(".json").write_text(json.dumps(summary(results), indent=1) + "\n")
+
+
+def _base(work: Path, pairs: int) -> Path:
+    """The finished base run, computed once (kept in ``work`` for a later call)."""
+    base, done = work / "base", work / "base" / ".bench_done"
+    if done.is_file() and json.loads(done.read_text()).get("pairs") == pairs:
+        print(f"base run: reusing {base}", file=sys.stderr, flush=True)
+        return base
+    shutil.rmtree(base, ignore_errors=True)
+    print(f"base run, {pairs} pairs ...", file=sys.stderr, flush=True)
+    secs = make_base(base, pairs)
+    done.write_text(json.dumps({"pairs": pairs, "seconds": round(secs, 1)}))
+    print(f"base run: {secs:.1f} s", file=sys.stderr, flush=True)
+    return base
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=10000)
     ap.add_argument("--out", default="reports/obstacle_edit.md")
-    ap.add_argument("--edits", nargs="*", default=list(EDITS))
+    ap.add_argument("--edits", nargs="*", default=list(EDITS), choices=list(EDITS))
+    ap.add_argument("--workdir", default=None, help="keep the base run here and reuse it")
+    ap.add_argument("--no-cold-same-data", action="store_true",
+                    help="skip the cold retraining on the incremental dataset (one training per edit)")
     args = ap.parse_args()
+    out = ROOT / args.out
+    keep = out.parent / "obstacle_edit_logs"
+    keep.mkdir(parents=True, exist_ok=True)
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        base = Path(tmp) / "base"
-        print(f"base run, {args.pairs} pairs ...", file=sys.stderr, flush=True)
-        base_s = make_base(base, args.pairs)
-        print(f"base run: {base_s:.1f} s", file=sys.stderr, flush=True)
+        work = Path(args.workdir).resolve() if args.workdir else Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        try:
+            base = _base(work, args.pairs)
+        except RunFailed as exc:
+            raise SystemExit(f"the base run failed, no edit was measured:\n{exc}") from None
         for name in args.edits:
             print(f"edit {name} ...", file=sys.stderr, flush=True)
-            results[name] = run_edit(base, Path(tmp), name)
-            print(json.dumps({name: results[name]}), file=sys.stderr, flush=True)
-            keep = ROOT / "reports" / "obstacle_edit_logs"
-            keep.mkdir(parents=True, exist_ok=True)
+            try:
+                results[name] = run_edit(base, work, name, not args.no_cold_same_data)
+            except Exception as exc:  # one edit's failure must not lose the others' results
+                results[name] = {key: None for key in KEYS} | {"error": f"{type(exc).__name__}: {exc}"}
+            for kind, logname in (("incremental", "run.log"), ("fresh", "run.log"),
+                                  ("incremental", "cold_train.log")):
+                log = work / f"{name}-{kind}" / logname
+                if log.is_file():
+                    suffix = "-cold-train" if logname == "cold_train.log" else ""
+                    shutil.copy(log, keep / f"{name}-{kind}{suffix}.log")
             for kind in ("incremental", "fresh"):
-                shutil.copy(Path(tmp) / f"{name}-{kind}" / "run.log", keep / f"{name}-{kind}.log")
+                shutil.rmtree(work / f"{name}-{kind}", ignore_errors=True)  # 10,000 pairs: disk
+            print(json.dumps({name: results[name]}), file=sys.stderr, flush=True)
+            _save(results, args.pairs, out)
     text = table(results, args.pairs)
-    out = ROOT / args.out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text + "\n")
     print(text)
-    print(json.dumps({k: {key: v[key] for key in ("incremental_s", "fresh_s", "replanned_fraction",
-                                                   "raw_incremental", "raw_fresh")}
-                      | {"details": v} for k, v in results.items()}))
+    print(json.dumps(summary(results)))
+    if any("error" in r for r in results.values()):
+        sys.exit(1)
 
 
 if __name__ == "__main__":
