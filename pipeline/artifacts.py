@@ -246,7 +246,13 @@ class ParquetSink:
         except BaseException as err:  # a full disk shows up here too: keep the old version
             with contextlib.suppress(BaseException):
                 self._writer.close()
-            return self._ctx.__exit__(type(err), err, err.__traceback__)
+            # atomic_path removes the temporary file and re-raises (an OSError as
+            # ArtifactError).  When it re-raises `err` itself, its __exit__ returns False, which
+            # from here would tell the `with` that nothing went wrong: a Ctrl-C or a failed
+            # cast while committing was swallowed and the file silently not written.
+            if not self._ctx.__exit__(type(err), err, err.__traceback__):
+                raise
+            return False
         return self._ctx.__exit__(exc_type, exc, tb)
 
 

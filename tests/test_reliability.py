@@ -252,6 +252,27 @@ def test_a_damaged_footer_key_that_hides_the_arrow_schema_is_refused(done, tmp_p
         art.read_table(target, "smooth_paths")
 
 
+@pytest.mark.parametrize("fault", [KeyboardInterrupt, ValueError])
+def test_a_fault_while_a_sink_commits_propagates_and_writes_nothing(tmp_path, fault):
+    """A Ctrl-C (or any error that is no OSError) while the sink flushes its last rows was
+    swallowed: the `with` went on as if the file were written, and a later read found it
+    missing (seen as a plan chunk 'unreadable' after Ctrl-C).  The fault is injected at
+    that one point; the writer is the real one."""
+    import pyarrow as pa
+
+    table = pa.table({"x": pa.array([1, 2, 3], pa.int64())})
+    sink = art.ParquetSink(tmp_path / "out.parquet", table.schema, {})
+
+    def fail(*_a, **_k):
+        raise fault()
+
+    sink._flush = fail
+    with pytest.raises(fault):
+        with sink:
+            sink.write(table)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # no file, no temporary
+
+
 # -- faults ----------------------------------------------------------------------------------
 
 DETERMINISTIC = [paths.ENDPOINTS, paths.PATHS_RAW, paths.PATHS_FILTERED, paths.PATHS_SMOOTH,
