@@ -15,10 +15,11 @@ the median time to a verified path against RRT + smoothing on the same queries,
 the training time.  The last line is the rows as JSON.
 
 ``--keep DIR`` keeps the workspaces; ``--retime DIR`` reruns only the evaluate
-stage in each kept workspace (`pipeline run evaluate --single --force`): the
-rates come out the same (evaluate is deterministic), the wall-clock figures are
-measured again, for when the first run shared the machine.  Training seconds
-stay those of the first run.
+stage in each kept workspace (`pipeline run evaluate --single --force`) with the
+current code copied in: on the kept data and models, the wall-clock figures are
+measured again, for when the first run shared the machine or the recall code
+changed (the rates change only if recall does).  Training seconds stay those of
+the first run.
 """
 
 from __future__ import annotations
@@ -44,12 +45,14 @@ SHIPPED = ("paper2d", "paper3d", "ambiguous2d")
 
 def run_case(name: str, env_file: Path, base: Path, extra: int, retime: bool = False) -> dict:
     ws = base / name
-    if retime:
-        return _finish(name, ws, env_file, ["run", "evaluate", "--single", "--force"])
-    ws.mkdir()
-    for d in ("pipeline", "stages"):
+    if not retime:
+        ws.mkdir()
+    for d in ("pipeline", "stages"):  # the current code, also when retiming kept data
+        shutil.rmtree(ws / d, ignore_errors=True)
         shutil.copytree(ROOT / d, ws / d, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / "dvc.yaml", ws)
+    if retime:
+        return _finish(name, ws, env_file, ["run", "evaluate", "--single", "--force"])
     (ws / "data" / "envs").mkdir(parents=True)
     shutil.copy(env_file, ws / "data" / "envs" / f"{name}.yaml")
     text = (ROOT / "params.yaml").read_text()

@@ -10,8 +10,8 @@ obstacles, the choice) into one call.  The kernels are cached on disk
 
 Conventions (shared with :mod:`pipeline.recall`):
 
-* ``Ws[l]`` (N, out, in) (transposed) and ``bs[l]`` (N, out) are layer l of all networks,
-  float32, normalisation already folded in.  Node k (heap order, 1-based) of
+* ``nets`` and ``gate`` are :func:`pack_layers` tuples (Wi, bi, Wh, bh, Wo, bo) of all
+  networks' layers, float32, normalisation already folded in.  Node k (heap order, 1-based) of
   expert j is network ``j * E + k - 1`` for the E top nodes that every expert has
   its own copy of, and the shared ``K * E + k - 1 - E`` below them
   (:func:`pipeline.nets.network_layout`).
@@ -25,38 +25,72 @@ import numpy as np
 from numba import njit, prange
 
 
-@njit(cache=True, nogil=True, fastmath=True)
-def _net(Ws, bs, net, x, bufs):
-    """Forward network ``net`` on input x (n_in,); returns the output buffer view.
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _dense(W, b, layer, net, x, y, relu):
+    """y = W[layer, net] x + b[layer, net] (ReLU where ``relu``), W (..., out, in): four
+    outputs per pass over x, each a contiguous dot product that the compiler vectorises
+    (fastmath lets it reorder the sum); four at once hide the latency of each sum's
+    reduction.  Indexed in place: a view per layer would cost two atomic reference counts."""
+    n_out = W.shape[2]
+    n_in = W.shape[3]
+    j = 0
+    while j + 4 <= n_out:
+        a0 = b[layer, net, j]
+        a1 = b[layer, net, j + 1]
+        a2 = b[layer, net, j + 2]
+        a3 = b[layer, net, j + 3]
+        for i in range(n_in):
+            xi = x[i]
+            a0 += W[layer, net, j, i] * xi
+            a1 += W[layer, net, j + 1, i] * xi
+            a2 += W[layer, net, j + 2, i] * xi
+            a3 += W[layer, net, j + 3, i] * xi
+        if relu:
+            a0 = max(a0, np.float32(0.0))
+            a1 = max(a1, np.float32(0.0))
+            a2 = max(a2, np.float32(0.0))
+            a3 = max(a3, np.float32(0.0))
+        y[j] = a0
+        y[j + 1] = a1
+        y[j + 2] = a2
+        y[j + 3] = a3
+        j += 4
+    while j < n_out:
+        acc = b[layer, net, j]
+        for i in range(n_in):
+            acc += W[layer, net, j, i] * x[i]
+        y[j] = max(acc, np.float32(0.0)) if relu else acc
+        j += 1
 
-    ``Ws[l][net]`` is stored transposed, (out, in): each output is one contiguous
-    dot product, which the compiler vectorises (fastmath lets it reorder the sum)."""
-    n_layers = len(Ws)
-    cur = x
-    for li in range(n_layers):
-        W = Ws[li][net]
-        b = bs[li][net]
-        n_out = W.shape[0]
-        n_in = W.shape[1]
-        out = bufs[li % 2, :n_out]
-        relu = li < n_layers - 1
-        for j in range(n_out):
-            acc = b[j]
-            for i in range(n_in):
-                acc += W[j, i] * cur[i]
-            out[j] = max(acc, 0.0) if relu else acc
-        cur = out
-    return cur
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _net(net, x, Wi, bi, Wh, bh, Wo, bo, h0, h1):
+    """Forward network ``net`` on input x (n_in,); returns the buffer (h0 or h1) whose first
+    n_out entries hold the output.
+
+    The layers come as three stacks (:func:`pack_layers`): input ``Wi[0, net]`` (H, n_in),
+    hidden-to-hidden ``Wh[l, net]`` (H, H), output ``Wo[0, net]`` (n_out, H), each in one
+    contiguous array, H padded to a multiple of 8 with zeros.  Measured on this project's
+    2-core machine: about 0.45 us per 4x30 network, against 2.6 us when the layers were a
+    tuple indexed at run time (the compiler then vectorised nothing)."""
+    _dense(Wi, bi, 0, net, x, h0, True)
+    a, b = h0, h1
+    for layer in range(Wh.shape[0]):
+        _dense(Wh, bh, layer, net, a, b, True)
+        a, b = b, a
+    _dense(Wo, bo, 0, net, a, b, False)
+    return b
 
 
 @njit(cache=True, nogil=True)
-def _recall_levels(Ws, bs, expert, n_experts, m_e, depth, lvl_from, lvl_to, pts, x, bufs):
+def _recall_levels(nets, expert, n_experts, m_e, depth, lvl_from, lvl_to, pts, x, h0, h1):
     """Fill the points of levels lvl_from..lvl_to of pts (2^depth + 1, dim) with expert
     ``expert``'s hierarchical recall (pts[0], pts[-1] and the levels above already set).
 
     Every network predicts its point as an offset from the middle of its two
     inputs (the scale folded into its last layer), so a point that lies on the
     chord costs the network nothing."""
+    Wi, bi, Wh, bh, Wo, bo = nets
     dim = pts.shape[1]
     m = 1 << depth
     for level in range(lvl_from, lvl_to + 1):
@@ -71,7 +105,7 @@ def _recall_levels(Ws, bs, expert, n_experts, m_e, depth, lvl_from, lvl_to, pts,
                 x[dim + c] = pts[b, c]
             node = n + i  # heap order, 1-based
             net = expert * m_e + node - 1 if node <= m_e else n_experts * m_e + node - 1 - m_e
-            y = _net(Ws, bs, net, x, bufs)
+            y = _net(net, x, Wi, bi, Wh, bh, Wo, bo, h0, h1)
             for c in range(dim):
                 pts[t, c] = 0.5 * (x[c] + x[dim + c]) + y[c]
 
@@ -165,7 +199,7 @@ def _coarse_length(pts, stride):
 
 
 @njit(cache=True, nogil=True)
-def _plan_one(Ws, bs, Gws, Gbs, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
+def _plan_one(nets, gate, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
               box_hi, sph_c, sph_r2, cand, out):
     """Answer one query into out (m, dim); returns (chosen expert, verified).
 
@@ -177,12 +211,9 @@ def _plan_one(Ws, bs, Gws, Gbs, use_gate, n_experts, m_e, depth, start, goal, lo
     shortest candidate is returned, unverified."""
     dim = start.shape[0]
     m = 1 << depth
-    width = 2 * dim
-    for W in Ws:
-        width = max(width, W.shape[1])
-    for W in Gws:
-        width = max(width, W.shape[1])
-    bufs = np.empty((2, width), dtype=np.float32)
+    width = max(nets[0].shape[2], nets[4].shape[2], gate[0].shape[2], gate[4].shape[2])
+    h0 = np.empty(width, dtype=np.float32)
+    h1 = np.empty(width, dtype=np.float32)
     x = np.empty(2 * dim, dtype=np.float32)
     top = 0
     while (1 << (top + 1)) - 1 <= m_e and top < depth:
@@ -195,7 +226,8 @@ def _plan_one(Ws, bs, Gws, Gbs, use_gate, n_experts, m_e, depth, start, goal, lo
         for c in range(dim):
             x[c] = start[c]
             x[dim + c] = goal[c]
-        scores = _net(Gws, Gbs, 0, x, bufs)
+        gi, gbi, gh, gbh, go, gbo = gate
+        scores = _net(0, x, gi, gbi, gh, gbh, go, gbo, h0, h1)
         neg = np.empty(n_experts)
         for e in range(n_experts):
             neg[e] = -scores[e]
@@ -204,7 +236,7 @@ def _plan_one(Ws, bs, Gws, Gbs, use_gate, n_experts, m_e, depth, start, goal, lo
     else:
         coarse = np.empty(n_experts)
         for e in range(n_experts):
-            _recall_levels(Ws, bs, e, n_experts, m_e, depth, 1, top, cand[e], x, bufs)
+            _recall_levels(nets, e, n_experts, m_e, depth, 1, top, cand[e], x, h0, h1)
             coarse[e] = _coarse_length(cand[e], m >> top)
         order = np.argsort(coarse)
     p = np.empty(dim)
@@ -214,7 +246,7 @@ def _plan_one(Ws, bs, Gws, Gbs, use_gate, n_experts, m_e, depth, start, goal, lo
     best_len = np.inf
     for r in range(n_experts):
         e = order[r]
-        _recall_levels(Ws, bs, e, n_experts, m_e, depth, top + 1, depth, cand[e], x, bufs)
+        _recall_levels(nets, e, n_experts, m_e, depth, top + 1, depth, cand[e], x, h0, h1)
         for v in range(m + 1):
             for c in range(dim):
                 pts64[v, c] = cand[e, v, c]
@@ -229,14 +261,14 @@ def _plan_one(Ws, bs, Gws, Gbs, use_gate, n_experts, m_e, depth, start, goal, lo
 
 
 @njit(cache=True, parallel=True)
-def _plan_many(Ws, bs, Gws, Gbs, use_gate, n_experts, m_e, depth, starts, goals, low, high, box_lo,
+def _plan_many(nets, gate, use_gate, n_experts, m_e, depth, starts, goals, low, high, box_lo,
                box_hi, sph_c, sph_r2, out, chosen, verified):
     n = starts.shape[0]
     m = out.shape[1]
     dim = starts.shape[1]
     for i in prange(n):
         cand = np.empty((n_experts, m, dim), dtype=np.float32)
-        e, ok = _plan_one(Ws, bs, Gws, Gbs, use_gate, n_experts, m_e, depth, starts[i], goals[i],
+        e, ok = _plan_one(nets, gate, use_gate, n_experts, m_e, depth, starts[i], goals[i],
                           low, high, box_lo, box_hi, sph_c, sph_r2, cand, out[i])
         chosen[i] = e
         verified[i] = ok
@@ -249,6 +281,34 @@ def _paths_free(paths, low, high, box_lo, box_hi, sph_c, sph_r2, free):
         p = np.empty(dim)
         q = np.empty(dim)
         free[i] = _path_free(paths[i], low, high, box_lo, box_hi, sph_c, sph_r2, p, q)
+
+
+def pack_layers(layers):
+    """[(W (N, in, out), b (N, out))] of an MLP with equal hidden layers -> the kernels'
+    (Wi, bi, Wh, bh, Wo, bo): Wi (1, N, H, in), Wh (L - 1, N, H, H), Wo (1, N, out, H), each
+    weight stored (out, in), float32, contiguous, the hidden width H padded with zeros to
+    a multiple of 8 (a padded unit is ReLU(0) = 0 and its outgoing weights are 0, so the
+    outputs are those of the unpadded network)."""
+    n_hidden = len(layers) - 1
+    if n_hidden < 1:
+        raise ValueError("an MLP for the kernels needs at least one hidden layer")
+    n, n_in, h = layers[0][0].shape
+    hp = -(-h // 8) * 8
+    n_out = layers[-1][0].shape[2]
+    wi = np.zeros((n, hp, n_in), np.float32)
+    bi = np.zeros((n, hp), np.float32)
+    wh = np.zeros((n_hidden - 1, n, hp, hp), np.float32)
+    bh = np.zeros((n_hidden - 1, n, hp), np.float32)
+    wo = np.zeros((n, n_out, hp), np.float32)
+    bo = np.zeros((n, n_out), np.float32)
+    wi[:, :h, :] = np.transpose(layers[0][0], (0, 2, 1))
+    bi[:, :h] = layers[0][1]
+    for li in range(1, n_hidden):
+        wh[li - 1, :, :h, :h] = np.transpose(layers[li][0], (0, 2, 1))
+        bh[li - 1, :, :h] = layers[li][1]
+    wo[:, :, :h] = np.transpose(layers[-1][0], (0, 2, 1))
+    bo[:] = layers[-1][1]
+    return wi[None], bi[None], wh, bh, wo[None], bo[None]
 
 
 class Obstacles:

@@ -72,25 +72,17 @@ class Model:
             raise ArtifactError(f"the weights hold {n_nets} networks, but {self.experts} experts of "
                                 f"depth {self.depth} need {need}; retrain")
         folded = self._fold_norm()
-        self._ws = tuple(np.ascontiguousarray(w.transpose(0, 2, 1)) for w, _ in folded)
-        self._bs = tuple(np.ascontiguousarray(b) for _, b in folded)
+        from .fastpath import _plan_one, pack_layers
+
+        self._kernel_one = _plan_one
+        self._nets = pack_layers(folded)
         self._use_gate = self.gate is not None and self.experts > 1
-        gate = self._fold_gate() if self._use_gate else [(np.zeros((1, 1, 1), np.float32),
-                                                           np.zeros((1, 1), np.float32))]
-        self._gws = tuple(np.ascontiguousarray(w.transpose(0, 2, 1)) for w, _ in gate)
-        self._gbs = tuple(np.ascontiguousarray(b) for _, b in gate)
+        no_gate = [(np.zeros((1, 1, 1), np.float32), np.zeros((1, 1), np.float32))] * 2
+        self._gate = pack_layers(self._fold_gate() if self._use_gate else no_gate)
         self._plan = level_plan(self.depth)
-        plan = self._expert_plan()
-
-        def stacks(pick):  # per level: the stacked matrices of the networks ``pick`` selects
-            return [(self._stack_level([(w[pick(nets)], b[pick(nets)][:, None, :])
-                                        for w, b in folded]), ia, ib, it)
-                    for nets, ia, ib, it in plan]
-
-        self._stacked = stacks(lambda nets: nets)
-        # per expert: its levels alone, for the gated batched plan
-        self._stacked_one = [stacks(lambda nets, j=j: nets.reshape(self.experts, -1)[j])
-                             for j in range(self.experts)]
+        # per level: the stacked matrices of all experts' networks, for BLAS (candidates)
+        self._stacked = [(self._stack_level([(w[nets], b[nets][:, None, :]) for w, b in folded]),
+                          ia, ib, it) for nets, ia, ib, it in self._expert_plan()]
         self._tls = threading.local()
         from .env import env_from_json
         from .fastpath import Obstacles
@@ -230,79 +222,44 @@ class Model:
         Each path is the shortest of the experts' candidates that is exactly
         collision-free against the real obstacles (``verified`` True); where no
         candidate is, the shortest candidate, with ``verified`` False (repair it).
+        The one-query kernel, over the queries in parallel (numba threads): measured
+        here, 1.1 to 1.6 times the throughput of BLAS over the gate's groups of queries,
+        which this replaced.
         """
         from .fastpath import _plan_many
 
         s, g = self._check_batch(starts, goals)
         n = len(s)
-        if self._use_gate and n >= 256:
-            return self._plan_gated(s, g)
         out = np.empty((n, 2**self.depth + 1, self.dim), dtype=np.float32)
         chosen = np.empty(n, dtype=np.int64)
         verified = np.empty(n, dtype=np.bool_)
         if n:
-            _plan_many(self._ws, self._bs, self._gws, self._gbs, self._use_gate, self.experts,
+            _plan_many(self._nets, self._gate, self._use_gate, self.experts,
                        self.m_e, self.depth, s, g, *self.obstacles.args(), out, chosen, verified)
         return out, verified, chosen
 
-    def _gate_scores(self, s, g):
-        x = np.concatenate([s, g], axis=1)
-        last = len(self._gws) - 1
-        for i, (w, b) in enumerate(zip(self._gws, self._gbs)):
-            x = x @ w[0].T + b[0]
-            if i < last:
-                np.maximum(x, 0, out=x)
-        return x
-
-    def _plan_gated(self, s, g):
-        """Many queries with BLAS: each query's experts in the gate's order, one rank at a
-        time, only for the queries still unanswered; candidates checked by the compiled
-        exact test.  Same answers as the one-query kernel, up to float rounding."""
-        n, m = len(s), 2**self.depth + 1
-        order = np.argsort(-self._gate_scores(s, g), axis=1, kind="stable")
-        out = np.empty((n, m, self.dim), dtype=np.float32)
-        chosen = order[:, 0].copy()
-        verified = np.zeros(n, dtype=np.bool_)
-        best_len = np.full(n, np.inf)
-        pending = np.arange(n)
-        for r in range(self.experts):
-            if not len(pending):
-                break
-            for e in np.unique(order[pending, r]):
-                idx = pending[order[pending, r] == e]
-                paths = self._blas_paths(s[idx], g[idx], self._stacked_one[e], 1)[:, 0]
-                free = self.obstacles.paths_free(paths)
-                length = np.linalg.norm(np.diff(paths.astype(np.float64), axis=1), axis=2).sum(1)
-                take = free | (length < best_len[idx])
-                out[idx[take]] = paths[take]
-                chosen[idx[take]] = e
-                best_len[idx[take]] = np.where(free[take], -1.0, length[take])
-                verified[idx[free]] = True
-            pending = pending[~verified[pending]]
-        return out, verified, chosen
-
-    def _buffers(self):
-        """Per-thread scratch for :meth:`plan_one`, allocated once: fixed addresses keep
-        its timing steady."""
-        bufs = getattr(self._tls, "bufs", None)
-        if bufs is None:
+    def _one_args(self):
+        """Per thread, :func:`fastpath._plan_one`'s whole argument tuple with its scratch
+        arrays, built once: the call then costs the compiled kernel and its dispatch, not
+        the Python around it (measured: the wrapper took 10 of a 40 us recall)."""
+        args = getattr(self._tls, "args", None)
+        if args is None:
             m = 2**self.depth + 1
-            bufs = (np.empty((self.experts, m, self.dim), dtype=np.float32),
-                    np.empty((m, self.dim), dtype=np.float32),
-                    np.empty(self.dim, dtype=np.float32), np.empty(self.dim, dtype=np.float32))
-            self._tls.bufs = bufs
-        return bufs
+            s, g = np.empty(self.dim, dtype=np.float32), np.empty(self.dim, dtype=np.float32)
+            args = (self._nets, self._gate, self._use_gate, self.experts, self.m_e, self.depth,
+                    s, g, *self.obstacles.args(),
+                    np.empty((self.experts, m, self.dim), dtype=np.float32),
+                    np.empty((m, self.dim), dtype=np.float32))
+            self._tls.args = args
+        return args
 
     def plan_one(self, start, goal):
         """One verified query: (path (2^d + 1, dim), verified), in one compiled call."""
-        from .fastpath import _plan_one
-
-        cand, out, s, g = self._buffers()
-        s[:] = start
-        g[:] = goal
-        _, ok = _plan_one(self._ws, self._bs, self._gws, self._gbs, self._use_gate, self.experts,
-                          self.m_e, self.depth, s, g, *self.obstacles.args(), cand, out)
-        return out.copy(), bool(ok)
+        args = self._one_args()
+        args[6][:] = start
+        args[7][:] = goal
+        ok = self._kernel_one(*args)[1]
+        return args[-1].copy(), ok
 
     def recall(self, starts, goals, chunk: int = 1024, threads: int | None = None) -> np.ndarray:
         """(n, dim) -> (n, 2^d + 1, dim): the network's answer, no planner involved

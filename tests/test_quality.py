@@ -196,8 +196,9 @@ def test_four_dimensions_end_to_end(workspace):
     assert meta["midpoints"]["depth"] == "auto"
 
 
-def test_batched_gated_plan_matches_one_query_at_a_time(ws2d):
-    """The BLAS path for many queries and the compiled one-query kernel give the same answers."""
+def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
+    """The compiled kernel (packed, padded layers) recalls what the BLAS path recalls for the
+    expert it chose, and the batched and one-query entry points give the same answers."""
     from pipeline.recall import load_model
     from pipeline.sampling import sample_endpoints
 
@@ -206,11 +207,18 @@ def test_batched_gated_plan_matches_one_query_at_a_time(ws2d):
     model = load_model(ws2d.file(paths.MODEL_DIR))
     assert model._use_gate
     s, g, _ = sample_endpoints(model.env, 400, 3, 10)
-    out, verified, chosen = model.plan(s, g)  # >= 256 queries: the gated BLAS path
+    out, verified, chosen = model.plan(s, g)
+    cand = model.candidates(s, g)  # (n, K, m, dim), numpy matmuls: an independent forward pass
+    assert np.allclose(out, cand[np.arange(len(s)), chosen], atol=1e-4)
+    assert len(set(chosen.tolist())) > 1  # the check exercises more than one expert's nets
     for i in range(0, 400, 7):
         p, ok = model.plan_one(s[i], g[i])
-        assert ok == verified[i] and np.allclose(p, out[i], atol=1e-4)
+        assert ok == verified[i] and np.allclose(p, out[i], atol=1e-5)
     assert np.array_equal(verified, ~collides(out.astype(float), model.env))
+    free = ~collides(cand.reshape(-1, *cand.shape[2:]).astype(float), model.env).reshape(cand.shape[:2])
+    # a verified answer is a clear candidate; an unverified one means no candidate is clear
+    assert np.all(free[np.arange(len(s)), chosen] == verified)
+    assert not free[~verified].any()
 
 
 class TestAlternativeRoutes:
