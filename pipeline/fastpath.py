@@ -10,8 +10,8 @@ obstacles, the choice) into one call.  The kernels are cached on disk
 
 Conventions (shared with :mod:`pipeline.recall`):
 
-* ``nets`` and ``gate`` are :func:`pack_layers` tuples (Wi, bi, Wh, bh, Wo, bo) of all
-  networks' layers, float32, normalisation already folded in.  Node k (heap order, 1-based) of
+* ``W, b`` (the hierarchy's networks) and ``GW, Gb`` (the gate) are :func:`pack_layers`
+  stacks of all networks' layers, float32, normalisation already folded in.  Node k (heap order, 1-based) of
   expert j is network ``j * E + k - 1`` for the E top nodes that every expert has
   its own copy of, and the shared ``K * E + k - 1 - E`` below them
   (:func:`pipeline.nets.network_layout`).
@@ -26,13 +26,11 @@ from numba import njit, prange
 
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _dense(W, b, layer, net, x, y, relu):
-    """y = W[layer, net] x + b[layer, net] (ReLU where ``relu``), W (..., out, in): four
+def _dense(W, b, layer, net, x, y, relu, n_out, n_in):
+    """y = W[layer, net, :n_out, :n_in] x + b[layer, net, :n_out] (ReLU where ``relu``): four
     outputs per pass over x, each a contiguous dot product that the compiler vectorises
     (fastmath lets it reorder the sum); four at once hide the latency of each sum's
     reduction.  Indexed in place: a view per layer would cost two atomic reference counts."""
-    n_out = W.shape[2]
-    n_in = W.shape[3]
     j = 0
     while j + 4 <= n_out:
         a0 = b[layer, net, j]
@@ -64,116 +62,132 @@ def _dense(W, b, layer, net, x, y, relu):
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _net(net, x, Wi, bi, Wh, bh, Wo, bo, h0, h1):
+def _net(net, x, W, b, n_in, n_out, h0, h1):
     """Forward network ``net`` on input x (n_in,); returns the buffer (h0 or h1) whose first
     n_out entries hold the output.
 
-    The layers come as three stacks (:func:`pack_layers`): input ``Wi[0, net]`` (H, n_in),
-    hidden-to-hidden ``Wh[l, net]`` (H, H), output ``Wo[0, net]`` (n_out, H), each in one
-    contiguous array, H padded to a multiple of 8 with zeros.  Measured on this project's
-    2-core machine: about 0.45 us per 4x30 network, against 2.6 us when the layers were a
-    tuple indexed at run time (the compiler then vectorised nothing)."""
-    _dense(Wi, bi, 0, net, x, h0, True)
-    a, b = h0, h1
-    for layer in range(Wh.shape[0]):
-        _dense(Wh, bh, layer, net, a, b, True)
-        a, b = b, a
-    _dense(Wo, bo, 0, net, a, b, False)
-    return b
+    All layers of all networks are one contiguous stack (:func:`pack_layers`): layer l of
+    network ``net`` is ``W[l, net]`` (H, H) stored (out, in), of which the input layer uses
+    the first n_in columns and the output layer the first n_out rows; H is the hidden
+    width padded to a multiple of 8 with zeros.  Measured on this project's 2-core
+    machine: about 0.5 us per 4x30 network, against 2.6 us when the layers were a tuple
+    indexed at run time (the compiler then vectorised nothing)."""
+    hid = W.shape[2]
+    last = W.shape[0] - 1
+    _dense(W, b, 0, net, x, h0, True, hid, n_in)
+    a, c = h0, h1
+    for layer in range(1, last):
+        _dense(W, b, layer, net, a, c, True, hid, hid)
+        a, c = c, a
+    _dense(W, b, last, net, a, c, False, n_out, hid)
+    return c
 
 
 @njit(cache=True, nogil=True)
-def _recall_levels(nets, expert, n_experts, m_e, depth, lvl_from, lvl_to, pts, x, h0, h1):
+def _recall_levels(W, b, expert, n_experts, m_e, depth, lvl_from, lvl_to, pts, x, h0, h1):
     """Fill the points of levels lvl_from..lvl_to of pts (2^depth + 1, dim) with expert
     ``expert``'s hierarchical recall (pts[0], pts[-1] and the levels above already set).
 
     Every network predicts its point as an offset from the middle of its two
     inputs (the scale folded into its last layer), so a point that lies on the
     chord costs the network nothing."""
-    Wi, bi, Wh, bh, Wo, bo = nets
     dim = pts.shape[1]
     m = 1 << depth
     for level in range(lvl_from, lvl_to + 1):
         n = 1 << (level - 1)
         step = m // n
         for i in range(n):
-            a = i * step
-            b = a + step
-            t = a + step // 2
+            ia = i * step
+            ib = ia + step
+            t = ia + step // 2
             for c in range(dim):
-                x[c] = pts[a, c]
-                x[dim + c] = pts[b, c]
+                x[c] = pts[ia, c]
+                x[dim + c] = pts[ib, c]
             node = n + i  # heap order, 1-based
             net = expert * m_e + node - 1 if node <= m_e else n_experts * m_e + node - 1 - m_e
-            y = _net(net, x, Wi, bi, Wh, bh, Wo, bo, h0, h1)
+            y = _net(net, x, W, b, 2 * dim, dim, h0, h1)
             for c in range(dim):
                 pts[t, c] = 0.5 * (x[c] + x[dim + c]) + y[c]
 
 
 @njit(cache=True, nogil=True)
-def _segment_hits(p, q, box_lo, box_hi, sph_c, sph_r2):
-    """Does segment p->q (float64) meet any obstacle?  Exact slab / closest-point tests."""
-    dim = p.shape[0]
-    for o in range(box_lo.shape[0]):
-        t0 = 0.0
-        t1 = 1.0
-        hit = True
-        for i in range(dim):
-            d = q[i] - p[i]
-            lo = box_lo[o, i]
-            hi = box_hi[o, i]
-            if d == 0.0:
-                if p[i] < lo or p[i] > hi:
+def _segments_hit(v, first, last, step, box_lo, box_hi, sph_c, sph_r2):
+    """Does any segment v[k] -> v[k + step], k = first, first + step, ... < last (float64),
+    meet an obstacle?  Exact slab / closest-point tests.
+
+    One call tests a whole chain: measured here, a call per segment cost about 0.1 us
+    each (6 us for a 65-point path among 3 boxes, against 0.8 us in one call).  A box
+    that lies clearly outside a segment's bounding box (by a margin of 1e-9, so that
+    rounding never decides) is passed over with comparisons alone, before the slab
+    test's divisions: the same answers."""
+    dim = v.shape[1]
+    for k in range(first, last, step):
+        e = k + step
+        for o in range(box_lo.shape[0]):
+            apart = False
+            for i in range(dim):
+                lo = min(v[k, i], v[e, i])
+                hi = max(v[k, i], v[e, i])
+                eps = 1e-9 * (1.0 + abs(lo) + abs(hi))
+                if box_hi[o, i] < lo - eps or box_lo[o, i] > hi + eps:
+                    apart = True
+                    break
+            if apart:
+                continue
+            t0 = 0.0
+            t1 = 1.0
+            hit = True
+            for i in range(dim):
+                pi = v[k, i]
+                d = v[e, i] - pi
+                lo = box_lo[o, i]
+                hi = box_hi[o, i]
+                if d == 0.0:
+                    if pi < lo or pi > hi:
+                        hit = False
+                        break
+                    continue
+                ta = (lo - pi) / d
+                tb = (hi - pi) / d
+                if ta > tb:
+                    ta, tb = tb, ta
+                if ta > t0:
+                    t0 = ta
+                if tb < t1:
+                    t1 = tb
+                if t0 > t1:
                     hit = False
                     break
-                continue
-            ta = (lo - p[i]) / d
-            tb = (hi - p[i]) / d
-            if ta > tb:
-                ta, tb = tb, ta
-            if ta > t0:
-                t0 = ta
-            if tb < t1:
-                t1 = tb
-            if t0 > t1:
-                hit = False
-                break
-        if hit:
-            return True
-    if sph_c.shape[0]:
-        dd = 0.0
-        for i in range(dim):
-            dd += (q[i] - p[i]) ** 2
-        for o in range(sph_c.shape[0]):
-            t = 0.0
-            if dd > 0.0:
-                for i in range(dim):
-                    t += (sph_c[o, i] - p[i]) * (q[i] - p[i])
-                t /= dd
-                t = min(1.0, max(0.0, t))
-            s = 0.0
-            for i in range(dim):
-                s += (p[i] + t * (q[i] - p[i]) - sph_c[o, i]) ** 2
-            if s <= sph_r2[o]:
+            if hit:
                 return True
+        if sph_c.shape[0]:
+            dd = 0.0
+            for i in range(dim):
+                dd += (v[e, i] - v[k, i]) ** 2
+            for o in range(sph_c.shape[0]):
+                t = 0.0
+                if dd > 0.0:
+                    for i in range(dim):
+                        t += (sph_c[o, i] - v[k, i]) * (v[e, i] - v[k, i])
+                    t /= dd
+                    t = min(1.0, max(0.0, t))
+                s = 0.0
+                for i in range(dim):
+                    s += (v[k, i] + t * (v[e, i] - v[k, i]) - sph_c[o, i]) ** 2
+                if s <= sph_r2[o]:
+                    return True
     return False
 
 
 @njit(cache=True, nogil=True)
-def _path_free(pts, low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
+def _path_free(pts, low, high, box_lo, box_hi, sph_c, sph_r2):
     """Every vertex inside the bounds and no segment meeting an obstacle."""
     m, dim = pts.shape
     for v in range(m):
         for c in range(dim):
             if pts[v, c] < low[c] or pts[v, c] > high[c]:
                 return False
-    for v in range(m - 1):
-        for c in range(dim):
-            p[c] = pts[v, c]
-            q[c] = pts[v + 1, c]
-        if _segment_hits(p, q, box_lo, box_hi, sph_c, sph_r2):
-            return False
-    return True
+    return not _segments_hit(pts, 0, m - 1, 1, box_lo, box_hi, sph_c, sph_r2)
 
 
 @njit(cache=True, nogil=True)
@@ -199,8 +213,8 @@ def _coarse_length(pts, stride):
 
 
 @njit(cache=True, nogil=True)
-def _plan_one(nets, gate, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
-              box_hi, sph_c, sph_r2, cand, out):
+def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
+            box_hi, sph_c, sph_r2, cand, out):
     """Answer one query into out (m, dim); returns (chosen expert, verified).
 
     The experts are tried in the order of the gate's scores (the expert it expects
@@ -211,7 +225,7 @@ def _plan_one(nets, gate, use_gate, n_experts, m_e, depth, start, goal, low, hig
     shortest candidate is returned, unverified."""
     dim = start.shape[0]
     m = 1 << depth
-    width = max(nets[0].shape[2], nets[4].shape[2], gate[0].shape[2], gate[4].shape[2])
+    width = max(W.shape[2], GW.shape[2])
     h0 = np.empty(width, dtype=np.float32)
     h1 = np.empty(width, dtype=np.float32)
     x = np.empty(2 * dim, dtype=np.float32)
@@ -226,8 +240,7 @@ def _plan_one(nets, gate, use_gate, n_experts, m_e, depth, start, goal, low, hig
         for c in range(dim):
             x[c] = start[c]
             x[dim + c] = goal[c]
-        gi, gbi, gh, gbh, go, gbo = gate
-        scores = _net(0, x, gi, gbi, gh, gbh, go, gbo, h0, h1)
+        scores = _net(0, x, GW, Gb, 2 * dim, n_experts, h0, h1)
         neg = np.empty(n_experts)
         for e in range(n_experts):
             neg[e] = -scores[e]
@@ -236,21 +249,19 @@ def _plan_one(nets, gate, use_gate, n_experts, m_e, depth, start, goal, low, hig
     else:
         coarse = np.empty(n_experts)
         for e in range(n_experts):
-            _recall_levels(nets, e, n_experts, m_e, depth, 1, top, cand[e], x, h0, h1)
+            _recall_levels(W, b, e, n_experts, m_e, depth, 1, top, cand[e], x, h0, h1)
             coarse[e] = _coarse_length(cand[e], m >> top)
         order = np.argsort(coarse)
-    p = np.empty(dim)
-    q = np.empty(dim)
     pts64 = np.empty((m + 1, dim))
     best = order[0]
     best_len = np.inf
     for r in range(n_experts):
         e = order[r]
-        _recall_levels(nets, e, n_experts, m_e, depth, top + 1, depth, cand[e], x, h0, h1)
+        _recall_levels(W, b, e, n_experts, m_e, depth, top + 1, depth, cand[e], x, h0, h1)
         for v in range(m + 1):
             for c in range(dim):
                 pts64[v, c] = cand[e, v, c]
-        if _path_free(pts64, low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
+        if _path_free(pts64, low, high, box_lo, box_hi, sph_c, sph_r2):
             out[:, :] = cand[e]
             return e, True
         length = _length(cand[e])
@@ -260,16 +271,26 @@ def _plan_one(nets, gate, use_gate, n_experts, m_e, depth, start, goal, low, hig
     return best, False
 
 
+@njit(cache=True, nogil=True)
+def _plan_one(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends, low, high, box_lo, box_hi,
+              sph_c, sph_r2, out):
+    """One query, ``ends`` (2, dim) its start and goal: :func:`_answer` (few arguments, as
+    each array costs the call's dispatch about 0.12 us)."""
+    cand = np.empty((n_experts, out.shape[0], out.shape[1]), dtype=np.float32)
+    return _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low, high,
+                   box_lo, box_hi, sph_c, sph_r2, cand, out)
+
+
 @njit(cache=True, parallel=True)
-def _plan_many(nets, gate, use_gate, n_experts, m_e, depth, starts, goals, low, high, box_lo,
+def _plan_many(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, low, high, box_lo,
                box_hi, sph_c, sph_r2, out, chosen, verified):
     n = starts.shape[0]
     m = out.shape[1]
     dim = starts.shape[1]
     for i in prange(n):
         cand = np.empty((n_experts, m, dim), dtype=np.float32)
-        e, ok = _plan_one(nets, gate, use_gate, n_experts, m_e, depth, starts[i], goals[i],
-                          low, high, box_lo, box_hi, sph_c, sph_r2, cand, out[i])
+        e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i],
+                        low, high, box_lo, box_hi, sph_c, sph_r2, cand, out[i])
         chosen[i] = e
         verified[i] = ok
 
@@ -278,37 +299,28 @@ def _plan_many(nets, gate, use_gate, n_experts, m_e, depth, starts, goals, low, 
 def _paths_free(paths, low, high, box_lo, box_hi, sph_c, sph_r2, free):
     n, m, dim = paths.shape
     for i in prange(n):
-        p = np.empty(dim)
-        q = np.empty(dim)
-        free[i] = _path_free(paths[i], low, high, box_lo, box_hi, sph_c, sph_r2, p, q)
+        free[i] = _path_free(paths[i], low, high, box_lo, box_hi, sph_c, sph_r2)
 
 
 def pack_layers(layers):
     """[(W (N, in, out), b (N, out))] of an MLP with equal hidden layers -> the kernels'
-    (Wi, bi, Wh, bh, Wo, bo): Wi (1, N, H, in), Wh (L - 1, N, H, H), Wo (1, N, out, H), each
-    weight stored (out, in), float32, contiguous, the hidden width H padded with zeros to
-    a multiple of 8 (a padded unit is ReLU(0) = 0 and its outgoing weights are 0, so the
-    outputs are those of the unpadded network)."""
-    n_hidden = len(layers) - 1
-    if n_hidden < 1:
+    (W (L, N, H, H), b (L, N, H)): layer l of network n is ``W[l, n]`` stored (out, in),
+    float32, contiguous, zero-padded to H, the hidden width rounded up to a multiple of 8
+    (and at least the input and output sizes).  A padded unit is ReLU(0) = 0 with outgoing
+    weights 0, so the outputs are those of the unpadded network; the kernels loop over
+    the real input and output sizes only."""
+    if len(layers) < 2:
         raise ValueError("an MLP for the kernels needs at least one hidden layer")
-    n, n_in, h = layers[0][0].shape
-    hp = -(-h // 8) * 8
-    n_out = layers[-1][0].shape[2]
-    wi = np.zeros((n, hp, n_in), np.float32)
-    bi = np.zeros((n, hp), np.float32)
-    wh = np.zeros((n_hidden - 1, n, hp, hp), np.float32)
-    bh = np.zeros((n_hidden - 1, n, hp), np.float32)
-    wo = np.zeros((n, n_out, hp), np.float32)
-    bo = np.zeros((n, n_out), np.float32)
-    wi[:, :h, :] = np.transpose(layers[0][0], (0, 2, 1))
-    bi[:, :h] = layers[0][1]
-    for li in range(1, n_hidden):
-        wh[li - 1, :, :h, :h] = np.transpose(layers[li][0], (0, 2, 1))
-        bh[li - 1, :, :h] = layers[li][1]
-    wo[:, :, :h] = np.transpose(layers[-1][0], (0, 2, 1))
-    bo[:] = layers[-1][1]
-    return wi[None], bi[None], wh, bh, wo[None], bo[None]
+    n = layers[0][0].shape[0]
+    width = max(max(w.shape[1], w.shape[2]) for w, _ in layers)
+    hp = -(-width // 8) * 8
+    w_all = np.zeros((len(layers), n, hp, hp), np.float32)
+    b_all = np.zeros((len(layers), n, hp), np.float32)
+    for li, (w, bias) in enumerate(layers):
+        n_in, n_out = w.shape[1], w.shape[2]
+        w_all[li, :, :n_out, :n_in] = np.transpose(w, (0, 2, 1))
+        b_all[li, :, :n_out] = bias
+    return w_all, b_all
 
 
 class Obstacles:
@@ -383,7 +395,7 @@ def _poly_length(v, n):
 
 
 @njit(cache=True, nogil=True)
-def _shortcut(v, n, out, low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
+def _shortcut(v, n, out, low, high, box_lo, box_hi, sph_c, sph_r2):
     """Greedy shortcut of the free polyline v[:n]: from each vertex jump to the farthest
     vertex a free segment reaches.  Writes out, returns its vertex count."""
     dim = v.shape[1]
@@ -394,10 +406,7 @@ def _shortcut(v, n, out, low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
     while i < n - 1:
         j = n - 1
         while j > i + 1:
-            for c in range(dim):
-                p[c] = v[i, c]
-                q[c] = v[j, c]
-            if not _segment_hits(p, q, box_lo, box_hi, sph_c, sph_r2):
+            if not _segments_hit(v, i, i + 1, j - i, box_lo, box_hi, sph_c, sph_r2):
                 break
             j -= 1
         for c in range(dim):
@@ -431,8 +440,6 @@ def consensus_round(verts, counts, nn, low, high, box_lo, box_hi, sph_c, sph_r2,
     for i in prange(n):
         cand = np.empty((l_max, dim))
         short = np.empty((l_max, dim))
-        p = np.empty(dim)
-        q = np.empty(dim)
         best_len = _poly_length(verts[i], counts[i])
         out[i, :counts[i]] = verts[i, :counts[i]]
         out_counts[i] = counts[i]
@@ -442,9 +449,9 @@ def consensus_round(verts, counts, nn, low, high, box_lo, box_hi, sph_c, sph_r2,
             m = _moved_route(verts, counts, i, j, cand)
             if _poly_length(cand, m) >= best_len * (1.0 - min_gain):
                 continue
-            if not _path_free(cand[:m], low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
+            if not _path_free(cand[:m], low, high, box_lo, box_hi, sph_c, sph_r2):
                 continue
-            m2 = _shortcut(cand, m, short, low, high, box_lo, box_hi, sph_c, sph_r2, p, q)
+            m2 = _shortcut(cand, m, short, low, high, box_lo, box_hi, sph_c, sph_r2)
             if _poly_length(short, m2) >= best_len * (1.0 - min_gain):
                 continue
             best_len = _poly_length(short, m2)
@@ -466,17 +473,15 @@ def route_alternatives(verts, counts, rows, donors, low, high, box_lo, box_hi, s
         i = rows[a]
         cand = np.empty((l_max, dim))
         short = np.empty((l_max, dim))
-        p = np.empty(dim)
-        q = np.empty(dim)
         own = _poly_length(verts[i], counts[i])
         for r in range(donors.shape[1]):
             out_counts[a, r] = 0
             if donors[a, r] == i:
                 continue
             m = _moved_route(verts, counts, i, donors[a, r], cand)
-            if not _path_free(cand[:m], low, high, box_lo, box_hi, sph_c, sph_r2, p, q):
+            if not _path_free(cand[:m], low, high, box_lo, box_hi, sph_c, sph_r2):
                 continue
-            m2 = _shortcut(cand, m, short, low, high, box_lo, box_hi, sph_c, sph_r2, p, q)
+            m2 = _shortcut(cand, m, short, low, high, box_lo, box_hi, sph_c, sph_r2)
             if _poly_length(short, m2) > own * max_ratio:
                 continue
             out[a, r, :m2] = short[:m2]

@@ -234,7 +234,7 @@ class Model:
         chosen = np.empty(n, dtype=np.int64)
         verified = np.empty(n, dtype=np.bool_)
         if n:
-            _plan_many(self._nets, self._gate, self._use_gate, self.experts,
+            _plan_many(*self._nets, *self._gate, self._use_gate, self.experts,
                        self.m_e, self.depth, s, g, *self.obstacles.args(), out, chosen, verified)
         return out, verified, chosen
 
@@ -244,20 +244,18 @@ class Model:
         the Python around it (measured: the wrapper took 10 of a 40 us recall)."""
         args = getattr(self._tls, "args", None)
         if args is None:
-            m = 2**self.depth + 1
-            s, g = np.empty(self.dim, dtype=np.float32), np.empty(self.dim, dtype=np.float32)
-            args = (self._nets, self._gate, self._use_gate, self.experts, self.m_e, self.depth,
-                    s, g, *self.obstacles.args(),
-                    np.empty((self.experts, m, self.dim), dtype=np.float32),
-                    np.empty((m, self.dim), dtype=np.float32))
+            args = (*self._nets, *self._gate, self._use_gate, self.experts, self.m_e, self.depth,
+                    np.empty((2, self.dim), dtype=np.float32), *self.obstacles.args(),
+                    np.empty((2**self.depth + 1, self.dim), dtype=np.float32))
             self._tls.args = args
         return args
 
     def plan_one(self, start, goal):
         """One verified query: (path (2^d + 1, dim), verified), in one compiled call."""
         args = self._one_args()
-        args[6][:] = start
-        args[7][:] = goal
+        ends = args[8]
+        ends[0] = start
+        ends[1] = goal
         ok = self._kernel_one(*args)[1]
         return args[-1].copy(), ok
 
