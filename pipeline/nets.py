@@ -120,7 +120,14 @@ class BatchedMLP:
 
 
 class Adam:
-    """Adam (Kingma & Ba) on one flat parameter tensor; same update as torch.optim.Adam."""
+    """Adam (Kingma & Ba) on one flat parameter tensor; the update of torch.optim.Adam, except
+    that the second moment is kept >= 1e-30.
+
+    The floor keeps the moments of rarely-updated weights (dead ReLU units) from decaying
+    into subnormal floats, which the CPU handles a hundred times slower: measured here,
+    it halves the optimiser's time (6.9 -> 3.3 s of a 32 s training).  Its effect on the
+    step is below float precision: sqrt(1e-30) = 1e-15, against eps = 1e-8.
+    """
 
     def __init__(self, flat, grad, lr, betas=(0.9, 0.999), eps=1e-8):
         self.flat, self.grad = flat, grad
@@ -133,7 +140,7 @@ class Adam:
         self.t += 1
         lr = self.lr if lr is None else lr
         self.m.mul_(self.b1).add_(self.grad, alpha=1 - self.b1)
-        self.v.mul_(self.b2).addcmul_(self.grad, self.grad, value=1 - self.b2)
+        self.v.mul_(self.b2).addcmul_(self.grad, self.grad, value=1 - self.b2).clamp_min_(1e-30)
         denom = (self.v / (1 - self.b2 ** self.t)).sqrt_().add_(self.eps)
         self.flat.addcdiv_(self.m, denom, value=-lr / (1 - self.b1 ** self.t))
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.nets import BatchedMLP, TrainConfig, forward_numpy, train_batched
+from pipeline.nets import Adam, BatchedMLP, TrainConfig, forward_numpy, train_batched
 from pipeline.recall import Model, level_plan
 from pipeline.training import split_pairs
 
@@ -35,6 +35,27 @@ def _toy(k=3, n=120, seed=0):
     x = rng.uniform(-1, 1, (k, n, 4)).astype(np.float32)
     y = np.stack([(x[j, :, :2] + x[j, :, 2:]) / 2 + 0.1 * np.sin(3 * x[j, :, :2]) for j in range(k)])
     return x, y.astype(np.float32)
+
+
+def test_adam_matches_torch_and_keeps_its_moments_out_of_subnormals():
+    gen = torch.Generator().manual_seed(3)
+    flat = torch.randn(500, generator=gen)
+    ref = torch.nn.Parameter(flat.clone())
+    grad = torch.zeros(500)
+    ours, theirs = Adam(flat, grad, 1e-3), torch.optim.Adam([ref], lr=1e-3)
+    scale = torch.ones(500)
+    scale[250:] = 1e-21  # gradients whose squares are subnormal floats (~1e-42)
+    for _ in range(200):
+        g = torch.randn(500, generator=gen) * scale
+        grad.copy_(g)
+        ref.grad = g.clone()
+        ours.step()
+        theirs.step()
+    assert torch.allclose(flat, ref.detach(), atol=1e-6, rtol=1e-5)
+    v_torch = theirs.state[ref]["exp_avg_sq"][250:]
+    assert float(v_torch.max()) < 1.18e-38 and float(v_torch.max()) > 0  # subnormal there
+    assert float(ours.v.min()) >= 1e-30  # floored here
+    assert torch.allclose(ours.v[:250], theirs.state[ref]["exp_avg_sq"][:250], rtol=1e-5)
 
 
 def test_training_is_deterministic_and_learns():
