@@ -48,9 +48,10 @@ train:
   lr_decay: true       # cosine decay to max_epochs
   experts: 8           # K hierarchies, each on its own one of every pair's valid routes; recall tries them
   expert_levels: 2     # ... each with its own top 2 levels (where routes part); deeper ones shared
-  reuse: none          # warm: start from the previous model when it has the same shape
-  warm_patience: 10    # ... and stop after this many epochs without validation gain
-  warm_lr: 0.0003      # ... at this learning rate
+  reuse: none          # warm: start from the previous model (and gate) when it has the same shape
+  warm_epochs: 30      # ... and train this many epochs, the learning rate decaying from warm_lr
+  warm_patience: 10    # ... or stop sooner, after this many epochs without validation gain
+  warm_lr: 0.001
 
 evaluate:
   planner: RRT

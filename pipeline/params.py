@@ -107,12 +107,15 @@ class TrainParams:
                                   "levels are shared")
     lr_decay: bool = spec(True, kind=bool, doc="cosine decay of the learning rate to max_epochs")
     reuse: str = spec("none", kind=str, choices=("none", "warm"),
-                      doc="warm: start from the previous model's weights when it has the same "
-                          "shape, and stop when the validation loss no longer improves")
+                      doc="warm: start from the previous model's weights (and gate) when it has "
+                          "the same shape, and train a short schedule from there")
+    warm_epochs: int = spec(30, kind=int, lo=1,
+                            doc="with reuse warm: the epochs of that schedule (the learning rate "
+                                "decays from warm_lr to 0 over them, with lr_decay)")
     warm_patience: int = spec(10, kind=int, lo=1, doc="with reuse warm: epochs without gain before stopping")
-    warm_lr: float = spec(0.0003, kind=float, lo=1e-7, hi=1.0,
-                          doc="with reuse warm: the learning rate (Adam's first steps at the full "
-                              "rate throw a trained model off its optimum)")
+    warm_lr: float = spec(0.001, kind=float, lo=1e-7, hi=1.0,
+                          doc="with reuse warm: the first learning rate (below lr: Adam's first "
+                              "steps at the full rate throw a trained model off its optimum)")
 
 
 @dataclass(frozen=True)

@@ -3,9 +3,9 @@ batched model (`models/lmln/`)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
+import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -48,11 +48,14 @@ def gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals):
     return np.where(free.any(axis=1), best, labels)
 
 
+GATE_LAYERS, GATE_UNITS = 2, 32
+
+
 def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, starts=None,
-               goals=None):
+               goals=None, init_flat=None):
     """A small classifier from (start, goal) to the expert recall should try first (the one
     whose recalled path is the shortest clear one, :func:`gate_labels`): (BatchedMLP of one
-    network, {"train": acc, "val": acc})."""
+    network, {"train": acc, "val": acc}).  ``init_flat``: a warm start's previous gate."""
     k = cfg.experts
     if env is None:
         labels = [assign_pairs(model, xn[:, rows], yo[:, rows], cfg) for rows in (tr, va)]
@@ -60,10 +63,11 @@ def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, sta
         labels = [gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals)
                   for rows in (tr, va)]
     onehot = [np.eye(k, dtype=np.float32)[lab][None] for lab in labels]
-    gcfg = TrainConfig(hidden_layers=2, hidden_units=32, batch_size=cfg.batch_size, lr=cfg.lr,
-                       max_epochs=cfg.max_epochs, patience=cfg.patience, lr_decay=cfg.lr_decay,
-                       seed=cfg.seed + 1)
-    gate, _curves, _info = train_batched(xn[:1, tr], onehot[0], xn[:1, va], onehot[1], gcfg)
+    gcfg = TrainConfig(hidden_layers=GATE_LAYERS, hidden_units=GATE_UNITS,
+                       batch_size=cfg.batch_size, lr=cfg.lr, max_epochs=cfg.max_epochs,
+                       patience=cfg.patience, lr_decay=cfg.lr_decay, seed=cfg.seed + 1)
+    gate, _curves, _info = train_batched(xn[:1, tr], onehot[0], xn[:1, va], onehot[1], gcfg,
+                                         init_flat=init_flat)
     acc = {}
     for name, rows, lab in (("train", tr, labels[0]), ("val", va, labels[1])):
         if len(rows):
@@ -95,6 +99,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                       seed=derive_seed(params.seed, "train"), experts=tp.experts,
                       expert_nodes=2**min(tp.expert_levels, depth) - 1)
     warm = None
+    cold_cfg = dataclasses.replace(cfg)
     if tp.reuse == "warm" and not reuse.forced():
         warm = previous_weights(root, cfg, data.k, xn.shape[2], yo.shape[2])
     routes = val_routes = None
@@ -107,16 +112,23 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     if warm is None:
         model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg, init,
                                             routes=routes, val_routes=val_routes)
-    else:
-        flat, warm_md5 = warm
-        cfg.patience, cfg.patience_on_mean, cfg.lr = tp.warm_patience, True, tp.warm_lr
+    else:  # a short schedule from the previous weights: warm_lr decaying over warm_epochs
+        flat, warm_md5, _ = warm
+        cfg.patience, cfg.patience_on_mean = tp.warm_patience, True
+        cfg.lr, cfg.max_epochs = tp.warm_lr, tp.warm_epochs
         model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg,
                                             init_flat=flat, routes=routes, val_routes=val_routes)
         info["warm_start"] = {"derived_from": {"path": paths.MODEL_DIR, "md5": warm_md5},
-                              "patience": tp.warm_patience, "lr": tp.warm_lr}
+                              "epochs": tp.warm_epochs, "patience": tp.warm_patience,
+                              "lr": tp.warm_lr}
     dim = env.dimension
-    gate = (train_gate(model, xn, yo, tr, va, cfg, env, depth, scale, data.x[0, :, :dim],
-                       data.x[0, :, dim:]) if tp.experts > 1 else None)
+    gate = None
+    if tp.experts > 1:  # the gate warm-starts too where the previous model has one of its shape
+        gate_flat = warm[2] if warm is not None else None
+        gate = train_gate(model, xn, yo, tr, va, cfg if gate_flat is not None else cold_cfg, env,
+                          depth, scale, data.x[0, :, :dim], data.x[0, :, dim:], init_flat=gate_flat)
+        if warm is not None:
+            info["warm_start"]["gate"] = "warm" if gate_flat is not None else "cold"
     if gate is not None:
         info["gate_accuracy"] = gate[1]
     with art.atomic_dir(root / paths.MODEL_DIR) as model_dir:  # the whole folder, or nothing
@@ -134,8 +146,8 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     experts = (f" x {tp.experts} experts (pairs won: {info['expert_pairs']})" if tp.experts > 1
                else "")
     if warm is not None:
-        say(f"train: warm start from the previous model ({warm[1][:8]}), stopping after "
-            f"{tp.warm_patience} epochs without validation gain")
+        say(f"train: warm start from the previous model ({warm[1][:8]}): {tp.warm_epochs} epochs "
+            f"from lr {tp.warm_lr:g}, or fewer after {tp.warm_patience} without validation gain")
     say(f"train: {data.k} networks{experts} on {len(train_ids)} pairs ({len(val_ids)} validation, "
         f"{len(test_ids)} held out), {info['epochs_run']} epochs in {info['train_seconds']:.2f} s; "
         f"best validation epochs {info['best_epochs']}")
@@ -171,7 +183,21 @@ def previous_weights(root: Path, cfg: TrainConfig, m: int, n_in: int, n_out: int
     if f"layers.{len(sizes) - 1}.weight" in weights:
         say("train: reuse: the previous model has another shape; training from scratch")
         return None
-    return np.concatenate(parts), prev[1]
+    return np.concatenate(parts), prev[1], _gate_flat(weights, n_in, cfg.experts)
+
+
+def _gate_flat(weights: dict, n_in: int, experts: int):
+    """The previous model's gate as one flat vector when it has this training's gate shape."""
+    if experts < 2:
+        return None
+    sizes = [n_in] + [GATE_UNITS] * GATE_LAYERS + [experts]
+    parts = []
+    for i, (a, b) in enumerate(zip(sizes, sizes[1:])):
+        w, bias = weights.get(f"gate.{i}.weight"), weights.get(f"gate.{i}.bias")
+        if w is None or bias is None or w.shape != (1, a, b) or bias.shape != (1, b):
+            return None
+        parts += [w.ravel(), bias.ravel()]
+    return np.concatenate(parts) if f"gate.{len(sizes) - 1}.weight" not in weights else None
 
 
 if __name__ == "__main__":

@@ -199,6 +199,13 @@ def test_warm_start_trains_from_the_previous_model(tmp_path):
     start = _meta(ws.file("models/lmln/learning_curves.parquet"))["extra"]["warm_start_val"]
     assert len(start) == len(warm_val) == len(cold_val)
     assert all(v <= s0 * (1 + 1e-6) for v, s0 in zip(warm_val, start))
+    assert warm["warm_start"]["gate"] == "warm"  # the gate starts from the previous gate too
+    # with gains to be had, the schedule's length bounds the epochs: warm_epochs, not max_epochs
+    params["train"].update(warm_epochs=4, warm_patience=50, warm_lr=1e-3)
+    ws.file("params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    ws.cli("run", "train", check=True)
+    short = json.loads(ws.file("reports/train_timing.json").read_text())
+    assert short["epochs_run"] == 4 and short["warm_start"]["epochs"] == 4
 
 
 def test_dvc_repro_reuses_the_version_its_lock_records(tmp_path):
