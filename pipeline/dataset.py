@@ -33,6 +33,34 @@ def hierarchical_points(states: np.ndarray, depth: int) -> np.ndarray:
     return point_at_fraction(states, np.arange(2**depth + 1) / 2**depth)
 
 
+def ragged(paths, dim: int):
+    """A list of (L_i, dim) arrays as (verts (n, max L, dim) zero-padded, counts (n,))."""
+    counts = np.array([len(p) for p in paths], dtype=np.int64)
+    verts = np.zeros((len(paths), int(counts.max()) if len(paths) else 1, dim))
+    for i, p in enumerate(paths):
+        verts[i, :len(p)] = p
+    return verts, counts
+
+
+def hierarchical_points_many(paths, depth: int, dim: int) -> np.ndarray:
+    """:func:`hierarchical_points` of many paths at once, (n, 2^d + 1, dim), the same to the
+    bit: ``paths`` a list of (L_i, dim) arrays, or (verts (n, L, dim), counts (n,)) padded
+    (count 0: zeros).  One compiled pass instead of a numpy call chain per path (at
+    10,000 pairs the midpoints stage made 250,000 such calls: 80 of its 98 s)."""
+    from .fastpath import _points_at_fractions
+
+    verts, counts = paths if isinstance(paths, tuple) else ragged(paths, dim)
+    verts = np.ascontiguousarray(verts, dtype=np.float64)
+    counts = np.ascontiguousarray(counts, dtype=np.int64)
+    out = np.zeros((len(verts), 2**depth + 1, dim))
+    if len(verts):
+        # the segment lengths with numpy's own reduction, row by row as point_at_fraction
+        seg = np.ascontiguousarray(np.linalg.norm(np.diff(verts, axis=1), axis=2)) \
+            if verts.shape[1] > 1 else np.zeros((len(verts), 1))
+        _points_at_fractions(verts, counts, seg, np.arange(2**depth + 1) / 2**depth, out)
+    return out
+
+
 ALT_COLUMNS = ("alt_input_a", "alt_input_b", "alt_target")
 
 
@@ -51,8 +79,7 @@ def midpoint_table(pair_ids, paths_list, depth: int, dim: int, alternatives=None
     ``alternatives`` (per pair, (R_i, 2^d + 1, dim) points of its other routes) fill the
     ``alt_*`` columns."""
     m = 2**depth
-    pts = np.stack([hierarchical_points(s, depth) for s in paths_list]) if paths_list else \
-        np.zeros((0, m + 1, dim))
+    pts = hierarchical_points_many(list(paths_list), depth, dim)
     if alternatives is None:
         alternatives = [np.zeros((0, m + 1, dim))] * len(pts)
     alt = {c: [] for c in ALT_COLUMNS}

@@ -323,6 +323,46 @@ def pack_layers(layers):
     return w_all, b_all
 
 
+@njit(cache=True, parallel=True)
+def _points_at_fractions(verts, counts, seg, fractions, out):
+    """Per polyline i (``verts[i, :counts[i]]``, segment lengths ``seg[i]``): its points at
+    the given fractions of arc length, into out (n, k, dim).  The arithmetic of
+    :func:`pipeline.geometry.point_at_fraction` step for step (cumulative sum, binary
+    search, clipped interpolation), so the points are the same to the bit."""
+    n, _l, dim = verts.shape
+    k = fractions.shape[0]
+    for i in prange(n):
+        m = counts[i]
+        if m == 0:
+            out[i] = 0.0
+            continue
+        nseg = m - 1
+        cum = np.empty(m)
+        cum[0] = 0.0
+        for a in range(nseg):
+            cum[a + 1] = cum[a] + seg[i, a]
+        total = cum[nseg]
+        for j in range(k):
+            if total == 0.0:
+                for c in range(dim):
+                    out[i, j, c] = verts[i, 0, c]
+                continue
+            target = fractions[j] * total
+            lo = 0  # searchsorted(cum, target, side="right"): first index with cum > target
+            hi = m
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if cum[mid] <= target:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            idx = min(max(lo - 1, 0), nseg - 1)
+            local = (target - cum[idx]) / seg[i, idx] if seg[i, idx] > 0 else 0.0
+            local = min(max(local, 0.0), 1.0)
+            for c in range(dim):
+                out[i, j, c] = verts[i, idx, c] + local * (verts[i, idx + 1, c] - verts[i, idx, c])
+
+
 class Obstacles:
     """An environment's real obstacles and bounds as the kernels' arrays."""
 

@@ -33,7 +33,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .dataset import hierarchical_points, node_fractions
+from .dataset import hierarchical_points_many, node_fractions, ragged
 from .fastpath import Obstacles, consensus_round, knn, route_alternatives
 
 MIN_GAIN = 1e-3  # a route is adopted only if it shortens the path by more than 0.1%
@@ -42,14 +42,6 @@ MIN_GAIN = 1e-3  # a route is adopted only if it shortens the path by more than 
 def _obstacles(env, grow: float) -> Obstacles:
     return Obstacles(SimpleNamespace(dimension=env.dimension, obstacles=env.inflated(grow),
                                      bounds=env.bounds))
-
-
-def _ragged(paths, dim):
-    counts = np.array([len(p) for p in paths], dtype=np.int64)
-    verts = np.zeros((len(paths), int(counts.max()) if len(paths) else 1, dim))
-    for i, p in enumerate(paths):
-        verts[i, :len(p)] = p
-    return verts, counts
 
 
 def consistent_routes(env, paths: list, rounds: int, neighbours: int):
@@ -63,7 +55,7 @@ def consistent_routes(env, paths: list, rounds: int, neighbours: int):
     if rounds == 0 or n < 2:
         return list(paths), stats
     dim = env.dimension
-    verts, counts = _ragged(paths, dim)
+    verts, counts = ragged(paths, dim)
     low, high = np.asarray(env.bounds.low), np.asarray(env.bounds.high)
     ends = verts[np.arange(n), counts - 1]
     feats = np.hstack([(verts[:, 0] - low) / (high - low), (ends - low) / (high - low)])
@@ -99,7 +91,7 @@ def oracle_rates(env, paths: list, depths, grow: float = 0.0) -> dict:
     obs = _obstacles(env, grow)
     out = {}
     for d in depths:
-        pts = np.stack([hierarchical_points(p, d) for p in paths]) if paths else np.zeros((0, 2, 2))
+        pts = hierarchical_points_many(paths, d, env.dimension)
         out[int(d)] = float(obs.paths_free(pts).mean()) if len(pts) else 0.0
     return out
 
@@ -160,13 +152,13 @@ def alternative_routes(env, routes: list, depth: int, neighbours: int, donors: i
     stats = {"pairs_with_alternatives": 0, "mean_alternatives": 0.0, "max_alternatives": 0}
     if n < 2 or max_alternatives == 0:
         return empty, stats
-    verts, counts = _ragged(routes, dim)
+    verts, counts = ragged(routes, dim)
     low, high = np.asarray(env.bounds.low), np.asarray(env.bounds.high)
     half = (high - low) / 2
     ends = verts[np.arange(n), counts - 1]
     feats = np.hstack([(verts[:, 0] - low) / (high - low), (ends - low) / (high - low)])
     nn = knn(np.ascontiguousarray(feats), neighbours)
-    primary = np.stack([hierarchical_points(p, depth) for p in routes])
+    primary = hierarchical_points_many((verts, counts), depth, dim)
     bends = bend_features(primary / half, depth)
     label = kmeans(bends, min(donors, n), seed)
     typical = []
@@ -183,12 +175,14 @@ def alternative_routes(env, routes: list, depth: int, neighbours: int, donors: i
         cand = np.zeros((hi - lo, donor.shape[1], verts.shape[1], dim))
         cc = np.zeros((hi - lo, donor.shape[1]), dtype=np.int64)
         route_alternatives(verts, counts, rows, donor, *obs.args(), ratio, cand, cc)
+        hps = hierarchical_points_many((cand.reshape(-1, *cand.shape[2:]), cc.reshape(-1)),
+                                       depth, dim).reshape(hi - lo, donor.shape[1], m, dim)
         for a, i in enumerate(rows):
             kept = [primary[i]]
             for r in range(donor.shape[1]):
                 if cc[a, r] == 0 or len(kept) > max_alternatives:
                     continue
-                hp = hierarchical_points(cand[a, r, :cc[a, r]], depth)
+                hp = hps[a, r]
                 if all(np.abs((hp - k) / half).max() > 0.1 for k in kept):
                     kept.append(hp)
             out.append(np.stack(kept[1:]) if len(kept) > 1 else empty[i])
