@@ -181,3 +181,21 @@ def test_midpoints_of_a_polyline():
     assert table["network"] == [1, 2, 3]
     assert table["input_a"] == [[0, 0], [0, 0], [2, 0]] and table["input_b"] == [[2, 2], [2, 0], [2, 2]]
     assert table["target"] == [[2, 0], [1, 0], [2, 1]]
+
+
+@pytest.mark.parametrize("dim", [2, 3, 4])
+def test_points_of_many_paths_at_once_equal_one_path_at_a_time_to_the_bit(dim):
+    from pipeline.dataset import hierarchical_points, hierarchical_points_many
+
+    rng = np.random.default_rng(dim)
+    paths = []
+    for _ in range(400):
+        p = rng.uniform(-1, 1, (int(rng.integers(1, 10)), dim))
+        if len(p) > 2 and rng.random() < 0.3:
+            p[1] = p[0]  # a zero-length segment
+        if rng.random() < 0.05:
+            p[:] = p[0]  # a path of one repeated point
+        paths.append(p)
+    for depth in (1, 3, 4):
+        one = np.stack([hierarchical_points(p, depth) for p in paths])
+        assert np.array_equal(hierarchical_points_many(paths, depth, dim), one)
