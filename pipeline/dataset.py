@@ -43,16 +43,21 @@ def ragged(paths, dim: int):
 
 
 def hierarchical_points_many(paths, depth: int, dim: int) -> np.ndarray:
-    """:func:`hierarchical_points` of many paths at once, (n, 2^d + 1, dim), the same to the
-    bit: ``paths`` a list of (L_i, dim) arrays, or (verts (n, L, dim), counts (n,)) padded
-    (count 0: zeros).  One compiled pass instead of a numpy call chain per path (at
-    10,000 pairs the midpoints stage made 250,000 such calls: 80 of its 98 s)."""
+    """:func:`hierarchical_points` of a list of (L_i, dim) paths at once, (n, 2^d + 1, dim),
+    the same to the bit (:func:`hierarchical_points_padded`)."""
+    return hierarchical_points_padded(*ragged(paths, dim), depth)
+
+
+def hierarchical_points_padded(verts: np.ndarray, counts: np.ndarray, depth: int) -> np.ndarray:
+    """:func:`hierarchical_points` of padded paths ``verts[i, :counts[i]]`` (count 0: zeros),
+    (n, 2^d + 1, dim), the same to the bit.  One compiled pass instead of a numpy call
+    chain per path (at 10,000 pairs the midpoints stage made 250,000 such calls: 80 of
+    its 98 s)."""
     from .fastpath import _points_at_fractions
 
-    verts, counts = paths if isinstance(paths, tuple) else ragged(paths, dim)
     verts = np.ascontiguousarray(verts, dtype=np.float64)
     counts = np.ascontiguousarray(counts, dtype=np.int64)
-    out = np.zeros((len(verts), 2**depth + 1, dim))
+    out = np.zeros((len(verts), 2**depth + 1, verts.shape[2]))
     if len(verts):
         # the segment lengths with numpy's own reduction, row by row as point_at_fraction
         seg = np.ascontiguousarray(np.linalg.norm(np.diff(verts, axis=1), axis=2)) \
@@ -79,7 +84,7 @@ def midpoint_table(pair_ids, paths_list, depth: int, dim: int, alternatives=None
     ``alternatives`` (per pair, (R_i, 2^d + 1, dim) points of its other routes) fill the
     ``alt_*`` columns."""
     m = 2**depth
-    pts = hierarchical_points_many(list(paths_list), depth, dim)
+    pts = hierarchical_points_many(paths_list, depth, dim)
     if alternatives is None:
         alternatives = [np.zeros((0, m + 1, dim))] * len(pts)
     alt = {c: [] for c in ALT_COLUMNS}

@@ -11,10 +11,10 @@ obstacles, the choice) into one call.  The kernels are cached on disk
 Conventions (shared with :mod:`pipeline.recall`):
 
 * ``W, b`` (the hierarchy's networks) and ``GW, Gb`` (the gate) are :func:`pack_layers`
-  stacks of all networks' layers, float32, normalisation already folded in.  Node k (heap order, 1-based) of
-  expert j is network ``j * E + k - 1`` for the E top nodes that every expert has
-  its own copy of, and the shared ``K * E + k - 1 - E`` below them
-  (:func:`pipeline.nets.network_layout`).
+  stacks of all networks' layers, float32, normalisation already folded in.  Node k
+  (heap order, 1-based) of expert j is network ``j * E + k - 1`` for the E top nodes
+  that every expert has its own copy of, and the shared ``K * E + k - 1 - E`` below
+  them (:func:`pipeline.nets.network_layout`).
 * Obstacles are closed sets (touching collides), as in :mod:`pipeline.geometry`:
   boxes ``(nb, dim)`` low/high, spheres ``(ns, dim)`` centres and squared radii.
 """
@@ -342,11 +342,12 @@ def _points_at_fractions(verts, counts, seg, fractions, out):
         for a in range(nseg):
             cum[a + 1] = cum[a] + seg[i, a]
         total = cum[nseg]
-        for j in range(k):
-            if total == 0.0:
+        if total == 0.0:  # every point is the start
+            for j in range(k):
                 for c in range(dim):
                     out[i, j, c] = verts[i, 0, c]
-                continue
+            continue
+        for j in range(k):
             target = fractions[j] * total
             lo = 0  # searchsorted(cum, target, side="right"): first index with cum > target
             hi = m

@@ -33,7 +33,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .dataset import hierarchical_points_many, node_fractions, ragged
+from .dataset import hierarchical_points_many, hierarchical_points_padded, node_fractions, ragged
 from .fastpath import Obstacles, consensus_round, knn, route_alternatives
 
 MIN_GAIN = 1e-3  # a route is adopted only if it shortens the path by more than 0.1%
@@ -158,7 +158,7 @@ def alternative_routes(env, routes: list, depth: int, neighbours: int, donors: i
     ends = verts[np.arange(n), counts - 1]
     feats = np.hstack([(verts[:, 0] - low) / (high - low), (ends - low) / (high - low)])
     nn = knn(np.ascontiguousarray(feats), neighbours)
-    primary = hierarchical_points_many((verts, counts), depth, dim)
+    primary = hierarchical_points_padded(verts, counts, depth)
     bends = bend_features(primary / half, depth)
     label = kmeans(bends, min(donors, n), seed)
     typical = []
@@ -175,8 +175,8 @@ def alternative_routes(env, routes: list, depth: int, neighbours: int, donors: i
         cand = np.zeros((hi - lo, donor.shape[1], verts.shape[1], dim))
         cc = np.zeros((hi - lo, donor.shape[1]), dtype=np.int64)
         route_alternatives(verts, counts, rows, donor, *obs.args(), ratio, cand, cc)
-        hps = hierarchical_points_many((cand.reshape(-1, *cand.shape[2:]), cc.reshape(-1)),
-                                       depth, dim).reshape(hi - lo, donor.shape[1], m, dim)
+        hps = hierarchical_points_padded(cand.reshape(-1, *cand.shape[2:]), cc.reshape(-1),
+                                         depth).reshape(hi - lo, donor.shape[1], m, dim)
         for a, i in enumerate(rows):
             kept = [primary[i]]
             for r in range(donor.shape[1]):
