@@ -16,6 +16,8 @@ from .seeds import derive_seed
 from .params import Params
 from .recall import CARD_VERSION
 
+GATE_LAYERS, GATE_UNITS = 2, 32  # the experts' gate: start and goal -> a score per expert
+
 
 def split_pairs(pair_ids: np.ndarray, n_test: int, val_fraction: float, seed: int):
     """Deterministic pair-level split: (train, val, test) pair ids, each sorted.
@@ -190,7 +192,8 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
         "networks": k,
         "experts": info["experts"],
         "expert_nodes": info["expert_nodes"],
-        "gate": ({"hidden_layers": 2, "hidden_units": 32, "accuracy": info.get("gate_accuracy")}
+        "gate": ({"hidden_layers": GATE_LAYERS, "hidden_units": GATE_UNITS,
+                  "accuracy": info.get("gate_accuracy")}
                  if gate is not None else None),
         "target": "offset from the middle of the two inputs, times out_scale (normalised)",
         "architecture": {"inputs": 2 * env.dimension, "outputs": env.dimension,

@@ -19,8 +19,9 @@ from pipeline.params import Params
 from pipeline.progress import say
 from pipeline.seeds import derive_seed
 from pipeline.stage_main import stage_main
-from pipeline.training import (MidpointData, first_routes, normalise, normalise_inputs,
-                               offset_targets, route_clusters, route_tables, save_model, split_pairs)
+from pipeline.training import (GATE_LAYERS, GATE_UNITS, MidpointData, first_routes, normalise,
+                               normalise_inputs, offset_targets, route_clusters, route_tables,
+                               save_model, split_pairs)
 
 
 def gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals):
@@ -46,9 +47,6 @@ def gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals):
     length = np.linalg.norm(np.diff(flat, axis=1), axis=2).sum(axis=1).reshape(n, k)
     best = np.where(free, length, np.inf).argmin(axis=1)
     return np.where(free.any(axis=1), best, labels)
-
-
-GATE_LAYERS, GATE_UNITS = 2, 32
 
 
 def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, starts=None,
@@ -99,9 +97,10 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                       seed=derive_seed(params.seed, "train"), experts=tp.experts,
                       expert_nodes=2**min(tp.expert_levels, depth) - 1)
     warm = None
-    cold_cfg = dataclasses.replace(cfg)
     if tp.reuse == "warm" and not reuse.forced():
         warm = previous_weights(root, cfg, data.k, xn.shape[2], yo.shape[2])
+    warm_cfg = dataclasses.replace(cfg, patience=tp.warm_patience, patience_on_mean=True,
+                                   lr=tp.warm_lr, max_epochs=tp.warm_epochs)
     routes = val_routes = None
     init = route_clusters(xn[:, tr], yo[:, tr], tp.experts, derive_seed(params.seed, "experts"))
     if tp.experts > 1 and data.alt_x.shape[0]:  # the pairs' other valid routes, for the experts
@@ -114,9 +113,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                                             routes=routes, val_routes=val_routes)
     else:  # a short schedule from the previous weights: warm_lr decaying over warm_epochs
         flat, warm_md5, _ = warm
-        cfg.patience, cfg.patience_on_mean = tp.warm_patience, True
-        cfg.lr, cfg.max_epochs = tp.warm_lr, tp.warm_epochs
-        model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg,
+        model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], warm_cfg,
                                             init_flat=flat, routes=routes, val_routes=val_routes)
         info["warm_start"] = {"derived_from": {"path": paths.MODEL_DIR, "md5": warm_md5},
                               "epochs": tp.warm_epochs, "patience": tp.warm_patience,
@@ -125,7 +122,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     gate = None
     if tp.experts > 1:  # the gate warm-starts too where the previous model has one of its shape
         gate_flat = warm[2] if warm is not None else None
-        gate = train_gate(model, xn, yo, tr, va, cfg if gate_flat is not None else cold_cfg, env,
+        gate = train_gate(model, xn, yo, tr, va, cfg if gate_flat is None else warm_cfg, env,
                           depth, scale, data.x[0, :, :dim], data.x[0, :, dim:], init_flat=gate_flat)
         if warm is not None:
             info["warm_start"]["gate"] = "warm" if gate_flat is not None else "cold"
@@ -172,33 +169,27 @@ def previous_weights(root: Path, cfg: TrainConfig, m: int, n_in: int, n_out: int
         say("train: reuse: the previous model is not readable from the cache; training from scratch")
         return None
     node, _ = network_layout(m, cfg.experts, min(m, cfg.expert_nodes or m))
-    sizes = [n_in] + [cfg.hidden_units] * cfg.hidden_layers + [n_out]
-    parts = []
-    for i, (a, b) in enumerate(zip(sizes, sizes[1:])):
-        w, bias = weights.get(f"layers.{i}.weight"), weights.get(f"layers.{i}.bias")
-        if w is None or bias is None or w.shape != (len(node), a, b) or bias.shape != (len(node), b):
-            say("train: reuse: the previous model has another shape; training from scratch")
-            return None
-        parts += [w.ravel(), bias.ravel()]
-    if f"layers.{len(sizes) - 1}.weight" in weights:
+    flat = _flat_weights(weights, "layers", [n_in] + [cfg.hidden_units] * cfg.hidden_layers
+                         + [n_out], len(node))
+    if flat is None:
         say("train: reuse: the previous model has another shape; training from scratch")
         return None
-    return np.concatenate(parts), prev[1], _gate_flat(weights, n_in, cfg.experts)
+    gate = (_flat_weights(weights, "gate", [n_in] + [GATE_UNITS] * GATE_LAYERS + [cfg.experts], 1)
+            if cfg.experts > 1 else None)
+    return flat, prev[1], gate
 
 
-def _gate_flat(weights: dict, n_in: int, experts: int):
-    """The previous model's gate as one flat vector when it has this training's gate shape."""
-    if experts < 2:
-        return None
-    sizes = [n_in] + [GATE_UNITS] * GATE_LAYERS + [experts]
+def _flat_weights(weights: dict, prefix: str, sizes: list, k: int):
+    """The ``prefix.i.weight`` / ``prefix.i.bias`` tensors of K networks of these layer sizes
+    as one flat vector (BatchedMLP's parameter order); None where any is missing, has
+    another shape, or there are more layers."""
     parts = []
     for i, (a, b) in enumerate(zip(sizes, sizes[1:])):
-        w, bias = weights.get(f"gate.{i}.weight"), weights.get(f"gate.{i}.bias")
-        if w is None or bias is None or w.shape != (1, a, b) or bias.shape != (1, b):
+        w, bias = weights.get(f"{prefix}.{i}.weight"), weights.get(f"{prefix}.{i}.bias")
+        if w is None or bias is None or w.shape != (k, a, b) or bias.shape != (k, b):
             return None
         parts += [w.ravel(), bias.ravel()]
-    return np.concatenate(parts) if f"gate.{len(sizes) - 1}.weight" not in weights else None
-
+    return None if f"{prefix}.{len(sizes) - 1}.weight" in weights else np.concatenate(parts)
 
 if __name__ == "__main__":
     stage_main("train", run_train)
