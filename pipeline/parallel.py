@@ -180,10 +180,6 @@ def _lost(job, what: str, detail: str = "") -> WorkerCrashed:
     return WorkerCrashed(f"{msg}. {detail}" if detail else msg)
 
 
-def n_workers(n_jobs: int) -> int:
-    return (os.cpu_count() or 1) if n_jobs == -1 else max(1, n_jobs)
-
-
 def run_chunks(jobs, resources, desc: str, unit_counts=None, timeout=None, total=None):
     """Yield the result of every job, in order, running them on ``resources``' backend.
 
@@ -197,7 +193,7 @@ def run_chunks(jobs, resources, desc: str, unit_counts=None, timeout=None, total
     if total is None:
         total = sum(j.get("units", 1) for j in jobs)
     _STOP.clear()
-    workers = n_workers(resources.n_jobs)
+    workers = resources.workers
     if resources.backend in ("local", "sequential"):
         _start_fork_server()
     bar = progress(total=total, desc=desc)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -134,6 +135,11 @@ class Resources:
     n_jobs: int = spec(2, kind=int, lo=-1, hi=4096, doc="worker processes; -1: all cores")
     backend: str = spec("local", kind=str, choices=BACKENDS)
     address: str = spec("", kind=str, doc="scheduler address for the dask backend")
+
+    @property
+    def workers(self) -> int:
+        """Worker processes (or threads) to use: ``n_jobs``, -1 meaning one per core."""
+        return (os.cpu_count() or 1) if self.n_jobs == -1 else max(1, self.n_jobs)
 
 
 SECTIONS: dict[str, type] = {

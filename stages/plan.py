@@ -19,7 +19,7 @@ from pipeline.errors import UnsolvableError
 from pipeline.fingerprint import stage_fingerprint
 from pipeline.geometry import path_length
 from pipeline.hashing import md5_file
-from pipeline.parallel import n_workers, run_chunks
+from pipeline.parallel import run_chunks
 from pipeline.params import Params
 from pipeline.planning import plan_chunk, planner_kwargs
 from pipeline.progress import say
@@ -57,7 +57,7 @@ def probe_solvable(env: Environment, params: Params, starts, goals) -> None:
             f"corridor. Reduce 'inflation' or move the obstacles.")
     p = params.plan
     k = min(p.probe_pairs, len(starts))
-    workers = n_workers(params.resources.n_jobs)
+    workers = params.resources.workers
     jobs = []
     for w in range(min(workers, k)):
         items = [(i, starts[i].tolist(), goals[i].tolist()) for i in range(w, k, workers)]
