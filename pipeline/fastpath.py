@@ -25,6 +25,9 @@ import numpy as np
 from numba import njit, prange
 
 
+MAX_MIXES = 64  # choices of experts above the last expert level that _mixed tries (K at 2 levels)
+
+
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _dense(W, b, layer, net, x, y, relu, n_out, n_in):
     """y = W[layer, net, :n_out, :n_in] x + b[layer, net, :n_out] (ReLU where ``relu``): four
@@ -83,31 +86,109 @@ def _net(net, x, W, b, n_in, n_out, h0, h1):
     return c
 
 
-@njit(cache=True, nogil=True)
-def _recall_levels(W, b, expert, n_experts, m_e, depth, lvl_from, lvl_to, pts, x, h0, h1):
-    """Fill the points of levels lvl_from..lvl_to of pts (2^depth + 1, dim) with expert
-    ``expert``'s hierarchical recall (pts[0], pts[-1] and the levels above already set).
-
-    Every network predicts its point as an offset from the middle of its two
-    inputs (the scale folded into its last layer), so a point that lies on the
-    chord costs the network nothing."""
+@njit(cache=True, nogil=True, inline="always")
+def _node_point(W, b, net, ia, ib, t, pts, x, h0, h1):
+    """pts[t] = network ``net``'s point between pts[ia] and pts[ib]: the middle of its two
+    inputs plus its offset (the scale folded into its last layer), so a point that lies
+    on the chord costs the network nothing."""
     dim = pts.shape[1]
+    for c in range(dim):
+        x[c] = pts[ia, c]
+        x[dim + c] = pts[ib, c]
+    y = _net(net, x, W, b, 2 * dim, dim, h0, h1)
+    for c in range(dim):
+        pts[t, c] = 0.5 * (x[c] + x[dim + c]) + y[c]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _net_of(node, expert, n_experts, m_e):
+    """The network of ``node`` (heap order, 1-based) in ``expert``'s hierarchy."""
+    return expert * m_e + node - 1 if node <= m_e else n_experts * m_e + node - 1 - m_e
+
+
+@njit(cache=True, nogil=True)
+def _recall_levels(W, b, expert, n_experts, m_e, depth, lvl_from, lvl_to, lo, hi, pts, x, h0,
+                   h1):
+    """Fill the points of levels lvl_from..lvl_to of pts (2^depth + 1, dim) that lie inside
+    pts[lo..hi] with expert ``expert``'s hierarchical recall (the span's ends and the
+    levels above already set; the whole path: lo = 0, hi = 2^depth)."""
     m = 1 << depth
     for level in range(lvl_from, lvl_to + 1):
         n = 1 << (level - 1)
         step = m // n
-        for i in range(n):
+        for i in range(lo // step, hi // step):
             ia = i * step
-            ib = ia + step
-            t = ia + step // 2
-            for c in range(dim):
-                x[c] = pts[ia, c]
-                x[dim + c] = pts[ib, c]
-            node = n + i  # heap order, 1-based
-            net = expert * m_e + node - 1 if node <= m_e else n_experts * m_e + node - 1 - m_e
-            y = _net(net, x, W, b, 2 * dim, dim, h0, h1)
-            for c in range(dim):
-                pts[t, c] = 0.5 * (x[c] + x[dim + c]) + y[c]
+            _node_point(W, b, _net_of(n + i, expert, n_experts, m_e), ia, ia + step,
+                        ia + step // 2, pts, x, h0, h1)
+
+
+@njit(cache=True, nogil=True)
+def _span_free(pts, pts64, lo, hi, low, high, box_lo, box_hi, sph_c, sph_r2):
+    """Points lo..hi of pts inside the bounds, and the chain between them clear."""
+    dim = pts.shape[1]
+    for v in range(lo, hi + 1):
+        for c in range(dim):
+            pts64[v, c] = pts[v, c]
+            if pts64[v, c] < low[c] or pts64[v, c] > high[c]:
+                return False
+    return not _segments_hit(pts64, lo, hi, 1, box_lo, box_hi, sph_c, sph_r2)
+
+
+@njit(cache=True, nogil=True)
+def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, high, box_lo,
+           box_hi, sph_c, sph_r2, max_combos):
+    """Search the experts' top levels node by node for a clear path into pts (its ends set):
+    True if one is found.
+
+    Every network is trained on the true endpoints of its interval (teacher-forced), so
+    any expert's network of a node can take any other expert's points as inputs.  Below
+    the last expert level (``top``) the segments are independent given their ends: for
+    each choice of experts at the nodes above it (tried in ``order``, at most
+    ``max_combos`` choices), each segment takes the first expert in ``order`` whose
+    segment, completed by the shared levels, is clear.  So it finds a clear mix of
+    experts wherever one exists among the choices tried, at K x 2^(top - 1) segment
+    recalls per choice."""
+    if top < 2:
+        return False  # one expert level: a mix is one expert's candidate, already tried
+    m = 1 << depth
+    n_up = (1 << (top - 1)) - 1  # expert nodes above the last expert level
+    n_seg = n_up + 1  # segments (nodes) of the last expert level
+    span = m // n_seg
+    combos = 1
+    for _ in range(n_up):
+        combos = min(combos * n_experts, max_combos)
+    for combo in range(combos):
+        rest = combo
+        for node in range(1, n_up + 1):  # heap order: every node after its parents
+            e = order[rest % n_experts]
+            rest //= n_experts
+            level = 0
+            while (1 << (level + 1)) <= node:
+                level += 1
+            step = m >> level
+            ia = (node - (1 << level)) * step
+            _node_point(W, b, _net_of(node, e, n_experts, m_e), ia, ia + step, ia + step // 2,
+                        pts, x, h0, h1)
+        clear = True
+        for sgi in range(n_seg):
+            lo = sgi * span
+            found = False
+            for r in range(n_experts):
+                e = order[r]
+                _node_point(W, b, _net_of(n_seg + sgi, e, n_experts, m_e), lo, lo + span,
+                            lo + span // 2, pts, x, h0, h1)
+                _recall_levels(W, b, e, n_experts, m_e, depth, top + 1, depth, lo, lo + span,
+                               pts, x, h0, h1)
+                if _span_free(pts, pts64, lo, lo + span, low, high, box_lo, box_hi, sph_c,
+                              sph_r2):
+                    found = True
+                    break
+            if not found:
+                clear = False
+                break
+        if clear:
+            return True
+    return False
 
 
 @njit(cache=True, nogil=True)
@@ -221,8 +302,9 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     to win for these endpoints), or without a gate in the order of their coarse
     (top-level) lengths; each candidate is completed with the shared deeper levels
     and checked exactly against the obstacles, and the first collision-free one is
-    the answer, so the usual query completes one candidate, not K.  If none is, the
-    shortest candidate is returned, unverified."""
+    the answer, so the usual query completes one candidate, not K.  If none is, a clear
+    mix of the experts' top levels is searched for (:func:`_mixed`; expert -1); failing
+    that, the shortest candidate is returned, unverified."""
     dim = start.shape[0]
     m = 1 << depth
     width = max(W.shape[2], GW.shape[2])
@@ -232,6 +314,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     top = 0
     while (1 << (top + 1)) - 1 <= m_e and top < depth:
         top += 1
+    levels = top  # the levels with a copy per expert
     for e in range(n_experts):
         for c in range(dim):
             cand[e, 0, c] = start[c]
@@ -249,7 +332,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     else:
         coarse = np.empty(n_experts)
         for e in range(n_experts):
-            _recall_levels(W, b, e, n_experts, m_e, depth, 1, top, cand[e], x, h0, h1)
+            _recall_levels(W, b, e, n_experts, m_e, depth, 1, top, 0, m, cand[e], x, h0, h1)
             coarse[e] = _coarse_length(cand[e], m >> top)
         order = np.argsort(coarse)
     pts64 = np.empty((m + 1, dim))
@@ -257,7 +340,8 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     best_len = np.inf
     for r in range(n_experts):
         e = order[r]
-        _recall_levels(W, b, e, n_experts, m_e, depth, top + 1, depth, cand[e], x, h0, h1)
+        _recall_levels(W, b, e, n_experts, m_e, depth, top + 1, depth, 0, m, cand[e], x, h0,
+                       h1)
         for v in range(m + 1):
             for c in range(dim):
                 pts64[v, c] = cand[e, v, c]
@@ -267,6 +351,11 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
         length = _length(cand[e])
         if length < best_len:
             best, best_len = e, length
+    out[0, :] = cand[0, 0]
+    out[m, :] = cand[0, m]
+    if _mixed(W, b, order, n_experts, m_e, depth, levels, out, pts64, x, h0, h1, low, high,
+              box_lo, box_hi, sph_c, sph_r2, MAX_MIXES):
+        return -1, True
     out[:, :] = cand[best]
     return best, False
 

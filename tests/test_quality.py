@@ -180,7 +180,7 @@ def test_experts_choose_one_route_where_regression_averages(experts):
     if experts == 1:
         assert verified.mean() < 0.5  # the average of above and below runs through the block
     else:
-        assert verified.mean() > 0.9 and set(chosen.tolist()) == {0, 1}  # each expert one side
+        assert verified.mean() > 0.9 and {0, 1} <= set(chosen.tolist())  # each expert one side
 
 
 def test_four_dimensions_end_to_end(workspace):
@@ -209,16 +209,87 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     s, g, _ = sample_endpoints(model.env, 400, 3, 10)
     out, verified, chosen = model.plan(s, g)
     cand = model.candidates(s, g)  # (n, K, m, dim), numpy matmuls: an independent forward pass
-    assert np.allclose(out, cand[np.arange(len(s)), chosen], atol=1e-4)
+    one = chosen >= 0  # -1: a mix of the experts' top levels (checked below)
+    assert np.allclose(out[one], cand[np.arange(len(s)), chosen][one], atol=1e-4)
     assert len(set(chosen.tolist())) > 1  # the check exercises more than one expert's nets
     for i in range(0, 400, 7):
         p, ok = model.plan_one(s[i], g[i])
         assert ok == verified[i] and np.allclose(p, out[i], atol=1e-5)
     assert np.array_equal(verified, ~collides(out.astype(float), model.env))
     free = ~collides(cand.reshape(-1, *cand.shape[2:]).astype(float), model.env).reshape(cand.shape[:2])
-    # a verified answer is a clear candidate; an unverified one means no candidate is clear
-    assert np.all(free[np.arange(len(s)), chosen] == verified)
-    assert not free[~verified].any()
+    # a verified answer is a clear candidate or a clear mix where no candidate is clear;
+    # an unverified one means no candidate is clear
+    assert np.all(free[np.arange(len(s)), chosen][one] == verified[one])
+    assert not free[~verified].any() and verified[~one].all() and not free[~one].any()
+    for i in np.flatnonzero(~one):
+        assert _points_are_recalls(model, out[i])
+
+
+def _points_are_recalls(model, path, atol=1e-4):
+    """Every point of ``path`` is some expert's network (or the shared one) applied to the
+    path's own points of its interval: an independent numpy forward pass."""
+    layers = model._fold_norm()
+    m = 2**model.depth
+    for level in range(1, model.depth + 1):
+        n = 2 ** (level - 1)
+        step = m // n
+        for i in range(n):
+            node, ia = n + i, i * step
+            nets = ([e * model.m_e + node - 1 for e in range(model.experts)] if node <= model.m_e
+                    else [model.experts * model.m_e + node - 1 - model.m_e])
+            x = np.r_[path[ia], path[ia + step]].astype(np.float32)
+            outs = []
+            for net in nets:
+                h = x
+                for li, (w, b) in enumerate(layers):
+                    h = h @ w[net] + b[net]
+                    h = np.maximum(h, 0) if li < len(layers) - 1 else h
+                outs.append(0.5 * (x[:model.dim] + x[model.dim:]) + h)
+            if not any(np.allclose(path[ia + step // 2], o, atol=atol) for o in outs):
+                return False
+    return True
+
+
+@pytest.mark.parametrize("expert_levels", [1, 2])
+def test_recall_mixes_experts_where_no_one_expert_is_clear(expert_levels):
+    """Two hand-built experts: one passes above both walls, one below; the left wall leaves
+    only its lower side free, the right wall only its upper.  Neither expert's path is
+    clear, but expert 1's left half and expert 0's right half are (every network is
+    trained teacher-forced, so it accepts the other's midpoint).  With two expert levels
+    recall finds that mix; with one, the halves cannot be chosen apart."""
+    env = parse_env({"name": "two-walls", "dimension": 2,
+                     "bounds": {"low": [-1.0, -1.0], "high": [1.0, 1.0]},
+                     "start_region": {"low": [-0.95, -0.05], "high": [-0.85, 0.05]},
+                     "goal_region": {"low": [0.85, -0.05], "high": [0.95, 0.05]}, "inflation": 0.0,
+                     "obstacles": [{"box": {"low": [-0.55, -0.1], "high": [-0.35, 0.9]}},
+                                   {"box": {"low": [0.35, -0.9], "high": [0.55, 0.1]}}]})
+    depth, k, hidden = 3, 2, 8
+    m_e = 2**expert_levels - 1
+    n_nets = k * m_e + 2**depth - 1 - m_e
+    # constant networks: zero weights, the output bias is the offset from the chord's middle
+    layers = [(np.zeros((n_nets, a, b), np.float32), np.zeros((n_nets, b), np.float32))
+              for a, b in [(4, hidden), (hidden, hidden), (hidden, 2)]]
+    for e, side in ((0, 1.0), (1, -1.0)):  # quarter points 0.5 above (expert 0) or below
+        for node in (2, 3):
+            net = e * m_e + node - 1 if node <= m_e else k * m_e + node - 1 - m_e
+            layers[-1][1][net] = (0.0, 0.5 * side)
+    if expert_levels == 1:  # the quarter points are shared: both go above
+        for node in (2, 3):
+            layers[-1][1][k * m_e + node - 1 - m_e] = (0.0, 0.5)
+    model = Model(depth, 2, np.full(2, -1.0), np.full(2, 1.0), layers, card={},
+                  env_json=json.dumps(env.to_json()), experts=k, expert_nodes=m_e)
+    s, g = np.array([[-0.9, 0.0]]), np.array([[0.9, 0.0]])
+    cand = model.candidates(s, g)[0].astype(float)
+    assert collides(cand, env).all()  # no single expert's path is clear
+    out, verified, chosen = model.plan(s, g)
+    one, ok = model.plan_one(s[0], g[0])
+    assert ok == verified[0] and np.allclose(one, out[0])
+    if expert_levels == 1:
+        assert not verified[0] and chosen[0] >= 0
+        return
+    assert verified[0] and chosen[0] == -1 and not collides(out.astype(float), env)[0]
+    assert out[0, 2, 1] < 0 < out[0, 6, 1]  # below on the left, above on the right
+    assert _points_are_recalls(model, out[0])
 
 
 class TestAlternativeRoutes:
