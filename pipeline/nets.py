@@ -13,6 +13,7 @@ the *true* endpoints of its interval, not from its parents' recalls.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -146,24 +147,114 @@ class Adam:
 
 
 def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=None, init_flat=None,
-                  routes=None, val_routes=None):
+                  routes=None, val_routes=None, threads: int = 1):
     """Train K networks on (K, N, in) -> (K, N, out) arrays (already normalised).
 
     Returns (model, curves, info): curves holds per-epoch train and validation
     MSE per network; each network's returned weights are those of its epoch of
     lowest validation loss (the last epoch if there is no validation set), so
     the epoch count is chosen by validation loss, per network.
+
+    With experts over only the top nodes, the experts' networks and the shared deeper
+    ones are two independent trainings (:func:`_parts`), each with its own seed; with
+    ``threads`` >= 2 they run side by side in two threads (torch releases the GIL in its
+    kernels).  Either way each part runs the same operations in the same order, so the
+    result never depends on ``threads``.
     """
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny matrices: one thread is faster, and results never depend on it
     torch.set_flush_denormal(True)  # Adam's tiny second moments: denormals are slow
     try:
         with torch.no_grad():
-            return _train(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes,
-                          val_routes)
+            parts = _parts(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes,
+                           val_routes)
+            if parts is None:
+                return _train(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes,
+                              val_routes)
+            t0 = time.perf_counter()
+            if threads >= 2:
+                from concurrent.futures import ThreadPoolExecutor
+
+                with ThreadPoolExecutor(1) as pool:
+                    first = pool.submit(_train, *parts[0])
+                    second = _train(*parts[1])
+                    first = first.result()
+            else:
+                first, second = _train(*parts[0]), _train(*parts[1])
+            return _merge(first, second, cfg, time.perf_counter() - t0)
     finally:
         torch.set_num_threads(prev_threads)
         torch.set_flush_denormal(False)
+
+
+SHARED_SEED_OFFSET = 2  # the shared networks' own seed: cfg.seed + 2 (the gate has cfg.seed + 1)
+
+
+def _parts(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes, val_routes):
+    """The arguments of two independent :func:`_train` calls, the experts' top nodes and the
+    shared deeper nodes, or None where the training is one piece.
+
+    The shared networks never depend on the experts: they learn every pair's own route
+    with weight 1 and are judged on it (see :func:`_cover_weights`, :func:`_weights`), so
+    they are a plain regression of their own.  The experts' networks are coupled to one
+    another (which route each expert takes) but not to the shared ones.  Patience (a
+    warm start's stop on the mean validation loss of all networks) would couple the two,
+    so a training with patience stays one piece."""
+    m = x_train.shape[0]
+    m_e = min(m, cfg.expert_nodes or m)
+    if cfg.experts < 2 or m_e >= m or cfg.patience:
+        return None
+    k_e = cfg.experts * m_e
+    flat_e = flat_s = None
+    if init_flat is not None:
+        sizes = [x_train.shape[2]] + [cfg.hidden_units] * cfg.hidden_layers + [y_train.shape[2]]
+        flat_e, flat_s = _split_flat(np.asarray(init_flat, dtype=np.float32).reshape(-1), sizes,
+                                     k_e + m - m_e, k_e)
+
+    def rows(a, sl):
+        return None if a is None else a[sl]
+
+    top, deep = slice(0, m_e), slice(m_e, m)
+    r_e = None if routes is None else (routes[0][:, top], routes[1][:, top], *routes[2:])
+    v_e = None if val_routes is None else (val_routes[0][:, top], val_routes[1][:, top],
+                                           *val_routes[2:])
+    cfg_s = dataclasses.replace(cfg, experts=1, expert_nodes=0,
+                                seed=cfg.seed + SHARED_SEED_OFFSET)
+    return ((x_train[top], y_train[top], rows(x_val, top), rows(y_val, top), cfg, assign_init,
+             flat_e, r_e, v_e),
+            (x_train[deep], y_train[deep], rows(x_val, deep), rows(y_val, deep), cfg_s, None,
+             flat_s, None, None))
+
+
+def _split_flat(flat, sizes, k, k_first):
+    """A flat parameter vector of k networks (BatchedMLP's order) as the vectors of networks
+    [:k_first] and [k_first:]."""
+    a, b, o = [], [], 0
+    for n_in, n_out in zip(sizes, sizes[1:]):
+        for per in (n_in * n_out, n_out):
+            block = flat[o:o + k * per].reshape(k, per)
+            a.append(block[:k_first].ravel())
+            b.append(block[k_first:].ravel())
+            o += k * per
+    return np.concatenate(a), np.concatenate(b)
+
+
+def _merge(first, second, cfg, seconds):
+    """One model, curves and info from the experts' part and the shared part, the networks
+    in :func:`network_layout`'s order (every expert's top nodes, then the shared ones)."""
+    (ma, ca, ia), (mb, cb, ib) = first, second
+    model = BatchedMLP(ma.k + mb.k, ma.sizes[0], ma.sizes[-1], len(ma.sizes) - 2, ma.sizes[1],
+                       generator=torch.Generator())  # every weight is overwritten
+    for p, pa_, pb in zip(model.params, ma.params, mb.params):
+        p.copy_(torch.cat([pa_, pb]))
+    curves = {"epoch": ca["epoch"],
+              "train": [a + b for a, b in zip(ca["train"], cb["train"])],
+              "val": [a + b for a, b in zip(ca["val"], cb["val"])]}
+    info = {**ia, "best_epochs": ia["best_epochs"] + ib["best_epochs"],
+            "best_epoch": max(ia["best_epoch"], ib["best_epoch"]), "train_seconds": seconds}
+    if "warm_start_val" in ia:
+        info["warm_start_val"] = ia["warm_start_val"] + ib["warm_start_val"]
+    return model, curves, info
 
 
 def network_layout(m: int, k_exp: int, m_e: int):

@@ -96,6 +96,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                       patience=tp.patience, lr_decay=tp.lr_decay,
                       seed=derive_seed(params.seed, "train"), experts=tp.experts,
                       expert_nodes=2**min(tp.expert_levels, depth) - 1)
+    threads = params.resources.workers  # the experts and the shared networks side by side
     warm = None
     if tp.reuse == "warm" and not reuse.forced():
         warm = previous_weights(root, cfg, data.k, xn.shape[2], yo.shape[2])
@@ -110,11 +111,12 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         val_routes = (xr[:, :, va], yr[:, :, va], vr[:, va])
     if warm is None:
         model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg, init,
-                                            routes=routes, val_routes=val_routes)
+                                            routes=routes, val_routes=val_routes, threads=threads)
     else:  # a short schedule from the previous weights: warm_lr decaying over warm_epochs
         flat, warm_md5, _ = warm
         model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], warm_cfg,
-                                            init_flat=flat, routes=routes, val_routes=val_routes)
+                                            init_flat=flat, routes=routes, val_routes=val_routes,
+                                            threads=threads)
         info["warm_start"] = {"derived_from": {"path": paths.MODEL_DIR, "md5": warm_md5},
                               "epochs": tp.warm_epochs, "patience": tp.warm_patience,
                               "lr": tp.warm_lr}

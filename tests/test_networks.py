@@ -163,3 +163,33 @@ def test_level_plan_indices():
     assert [p[0].tolist() for p in plan] == [[1], [2, 3]]
     assert [(p[1].tolist(), p[2].tolist(), p[3].tolist()) for p in plan] == [
         ([0], [4], [2]), ([0, 2], [2, 4], [1, 3])]
+
+
+def test_experts_and_shared_networks_train_apart_in_threads_with_the_same_bytes():
+    """With experts over the top node only, the experts' networks and the shared deeper ones
+    are two trainings: run side by side in two threads or one after the other, the bytes are
+    the same; the shared networks are a plain regression of their own (the same weights as
+    training them alone with their seed), and the experts' part never sees them."""
+    import dataclasses
+
+    from pipeline.nets import SHARED_SEED_OFFSET
+
+    x, y = _toy(k=3, n=160)
+    cfg = TrainConfig(hidden_layers=2, hidden_units=8, batch_size=20, lr=1e-2, max_epochs=8,
+                      seed=3, experts=2, expert_nodes=1)
+    init = (np.arange(140) % 2)
+    args = (x[:, :140], y[:, :140], x[:, 140:], y[:, 140:], cfg, init)
+    one, c1, i1 = train_batched(*args, threads=1)
+    two, c2, i2 = train_batched(*args, threads=2)
+    assert torch.equal(one.flat, two.flat) and c1 == c2 and i1["best_epochs"] == i2["best_epochs"]
+    assert one.k == 2 * 1 + 2 and len(c1["val"][0]) == 4  # 2 experts x node 1, then nodes 2, 3
+    alone, _, _ = train_batched(x[1:, :140], y[1:, :140], x[1:, 140:], y[1:, 140:],
+                                dataclasses.replace(cfg, experts=1, expert_nodes=0,
+                                                    seed=cfg.seed + SHARED_SEED_OFFSET))
+    for p, q in zip(one.params, alone.params):
+        assert torch.equal(p[2:], q)
+    y2 = y.copy()
+    y2[2] = -y2[2]  # other targets for a shared network: the experts' weights do not move
+    other, _, _ = train_batched(x[:, :140], y2[:, :140], x[:, 140:], y2[:, 140:], cfg, init)
+    for p, q in zip(one.params, other.params):
+        assert torch.equal(p[:3], q[:3]) and not torch.equal(p[3], q[3])
