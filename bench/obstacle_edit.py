@@ -20,8 +20,9 @@ An edit that fails is recorded with its error and the others still run.
 After every edit the results so far are written to ``--out`` (the table) and
 beside it as ``.json``, so a run cut short keeps what it finished.  With
 ``--workdir DIR`` the base run is kept in DIR/base and reused by a later call
-with the same ``--pairs`` (e.g. to redo one edit).  Prints a table and, as its
-last line, one JSON object with keys added, moved and removed.
+with the same ``--pairs`` (e.g. to redo one edit); the edits always run the
+current code.  Prints a table and, as its last line, one JSON object with keys
+added, moved and removed.
 """
 
 from __future__ import annotations
@@ -75,9 +76,7 @@ def _env_doc() -> dict:
 
 def make_base(base: Path, pairs: int) -> float:
     base.mkdir(parents=True)
-    for name in ("pipeline", "stages"):
-        shutil.copytree(ROOT / name, base / name, ignore=shutil.ignore_patterns("__pycache__"))
-    shutil.copy(ROOT / "dvc.yaml", base)
+    _current_code(base)
     (base / "data" / "envs").mkdir(parents=True)
     (base / "data" / "envs" / "edit2d.yaml").write_text(yaml.safe_dump(_env_doc(), sort_keys=False))
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
@@ -88,6 +87,15 @@ def make_base(base: Path, pairs: int) -> float:
     params["evaluate"]["recall_repeats"] = 20  # a timing figure's rounds: a fixed cost, not quality
     (base / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     return _cli(base, "run", "all")
+
+
+def _current_code(ws: Path) -> None:
+    """The project's current code in ``ws``: a kept base run may be older than the code, and
+    both runs of an edit measure the code as it is now (the edit makes every stage stale)."""
+    for name in ("pipeline", "stages"):
+        shutil.rmtree(ws / name, ignore_errors=True)
+        shutil.copytree(ROOT / name, ws / name, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "dvc.yaml", ws)
 
 
 def _edit(ws: Path, name: str) -> None:
@@ -142,6 +150,7 @@ def run_edit(base: Path, tmp: Path, name: str, cold_same_data: bool = True) -> d
     for ws in (inc, fresh):
         shutil.rmtree(ws, ignore_errors=True)
         shutil.copytree(base, ws, symlinks=True)
+        _current_code(ws)
         _edit(ws, name)
     inc_s = _cli(inc, "run", "all")
     fresh_s = _cli(fresh, "run", "all", "--force")

@@ -2,6 +2,7 @@
 
     python bench/suite.py [--only NAME ...] [--extra 400] [--out reports/suite.md] [--keep DIR]
     python bench/suite.py --retime DIR    # rerun only evaluate in kept workspaces
+    python bench/suite.py --retrain DIR   # rerun train and evaluate in kept workspaces
 
 
 For each layout of ``pipeline.layouts.SUITE`` (seeded: rooms, walls, forests,
@@ -19,7 +20,10 @@ stage in each kept workspace (`pipeline run evaluate --single --force`) with the
 current code copied in: on the kept data and models, the wall-clock figures are
 measured again, for when the first run shared the machine or the recall code
 changed (the rates change only if recall does).  Training seconds stay those of
-the first run.
+the first run.  ``--retrain DIR`` reruns train and then evaluate (each `--single --force`)
+in each kept workspace with the current code, on the kept datasets: for a change of the
+training or recall code that leaves the dataset stages' outputs as they were (check that
+`pipeline run all --dry` would rerun nothing else for a reason other than code).
 """
 
 from __future__ import annotations
@@ -43,15 +47,21 @@ from pipeline.layouts import SUITE, write_layout  # noqa: E402
 SHIPPED = ("paper2d", "paper3d", "ambiguous2d")
 
 
-def run_case(name: str, env_file: Path, base: Path, extra: int, retime: bool = False) -> dict:
+def run_case(name: str, env_file: Path, base: Path, extra: int, retime: bool = False,
+             retrain: bool = False) -> dict:
     ws = base / name
-    if not retime:
+    if not (retime or retrain):
         ws.mkdir()
     for d in ("pipeline", "stages"):  # the current code, also when retiming kept data
         shutil.rmtree(ws / d, ignore_errors=True)
         shutil.copytree(ROOT / d, ws / d, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / "dvc.yaml", ws)
-    if retime:
+    if retrain:
+        proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", "train", "--single",
+                               "--force"], cwd=ws, capture_output=True, text=True)
+        if proc.returncode != 0:
+            return {"layout": name, "error": proc.stderr.strip().splitlines()[-1:]}
+    if retime or retrain:
         return _finish(name, ws, env_file, ["run", "evaluate", "--single", "--force"])
     (ws / "data" / "envs").mkdir(parents=True)
     shutil.copy(env_file, ws / "data" / "envs" / f"{name}.yaml")
@@ -114,9 +124,10 @@ def main() -> None:
     ap.add_argument("--out", default="reports/suite.md")
     ap.add_argument("--keep", help="keep the workspaces in this folder (new or empty)")
     ap.add_argument("--retime", help="rerun only evaluate in the workspaces kept in this folder")
+    ap.add_argument("--retrain", help="rerun train and evaluate in the workspaces kept in this folder")
     args = ap.parse_args()
     rows = []
-    keep = args.retime or args.keep
+    keep = args.retrain or args.retime or args.keep
     with (contextlib.nullcontext(keep) if keep else
           tempfile.TemporaryDirectory(prefix="lmln-suite-")) as tmp:
         base = Path(tmp)
@@ -130,9 +141,10 @@ def main() -> None:
             if args.only and name not in args.only:
                 continue
             t0 = time.perf_counter()
-            if args.retime and not (base / name).is_dir():
+            if (args.retime or args.retrain) and not (base / name).is_dir():
                 continue
-            rows.append(run_case(name, env_file, base, args.extra, retime=bool(args.retime)))
+            rows.append(run_case(name, env_file, base, args.extra, retime=bool(args.retime),
+                                 retrain=bool(args.retrain)))
             print(f"{name}: done in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     text = table(rows)
     print(text)
