@@ -158,8 +158,10 @@ def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=
     With experts over only the top nodes, the experts' networks and the shared deeper
     ones are two independent trainings (:func:`_parts`), each with its own seed; with
     ``threads`` >= 2 they run side by side in two threads (torch releases the GIL in its
-    kernels).  Either way each part runs the same operations in the same order, so the
-    result never depends on ``threads``.
+    kernels).  They advance one epoch at a time in lockstep, and one rule, on all networks'
+    validation losses, decides when to stop (:func:`_lockstep`), so patience means what it
+    means for one piece.  Either way each part runs the same operations in the same order,
+    so the result never depends on ``threads``.
     """
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny matrices: one thread is faster, and results never depend on it
@@ -169,40 +171,94 @@ def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=
             parts = _parts(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes,
                            val_routes)
             if parts is None:
-                return _train(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes,
-                              val_routes)
+                parts = [(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes,
+                          val_routes)]
             t0 = time.perf_counter()
-            if threads >= 2:
-                from concurrent.futures import ThreadPoolExecutor
-
-                with ThreadPoolExecutor(1) as pool:
-                    first = pool.submit(_train, *parts[0])
-                    second = _train(*parts[1])
-                    first = first.result()
-            else:
-                first, second = _train(*parts[0]), _train(*parts[1])
-            return _merge(first, second, cfg, time.perf_counter() - t0)
+            done = _lockstep([_epochs(*a) for a in parts], cfg, threads)
+            if len(done) == 1:
+                return done[0]
+            return _merge(*done, time.perf_counter() - t0)
     finally:
         torch.set_num_threads(prev_threads)
         torch.set_flush_denormal(False)
+
+
+def _thread_setup() -> None:
+    """A training thread's own state: flushing denormals is a per-thread CPU flag, and
+    torch's gradient mode is per thread too."""
+    torch.set_flush_denormal(True)
+    torch.set_grad_enabled(False)
+
+
+def _advance(gen, stop):
+    """One step of an :func:`_epochs` generator: (finished, its yield or its result)."""
+    try:
+        return False, gen.send(stop)
+    except StopIteration as end:
+        return True, end.value
+
+
+def _lockstep(gens, cfg, threads):
+    """Run :func:`_epochs` generators (every part of one training) an epoch at a time, all
+    together, and stop them together by one patience rule over all their networks (as
+    if they were one batched model): with ``cfg.patience_on_mean``, after ``patience``
+    epochs without a 0.1% gain of the mean of every network's best validation loss;
+    otherwise after ``patience`` epochs in which no network improved.  Returns each
+    part's (model, curves, info)."""
+    pool = None
+    if threads >= 2 and len(gens) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(len(gens) - 1, initializer=_thread_setup)
+    try:
+        def step(stop):
+            futures = [pool.submit(_advance, g, stop) for g in gens[1:]] if pool else []
+            out = [_advance(gens[0], stop)]
+            out += [f.result() for f in futures] if pool else [_advance(g, stop) for g in gens[1:]]
+            return out
+
+        out = step(None)  # set-up: each part's best validation losses before any epoch
+        best = [v for _, (v, _) in out]
+        best_mean = float(torch.cat(best).mean()) if best[0] is not None else math.inf
+        since_best = 0
+        stop = False
+        while True:
+            out = step(stop)
+            if all(fin for fin, _ in out):
+                return [r for _, r in out]
+            best = [r[0] for _, r in out]
+            improved = any(r[1] for _, r in out)
+            if best[0] is None:  # no validation set: nothing to be patient about
+                continue
+            if cfg.patience_on_mean:
+                mean_val = float(torch.cat(best).mean())
+                if mean_val < best_mean * (1 - 1e-3):
+                    best_mean, since_best = mean_val, 0
+                else:
+                    since_best += 1
+            else:
+                since_best = 0 if improved else since_best + 1
+            stop = bool(cfg.patience) and since_best >= cfg.patience
+    finally:
+        if pool is not None:
+            pool.shutdown()
 
 
 SHARED_SEED_OFFSET = 2  # the shared networks' own seed: cfg.seed + 2 (the gate has cfg.seed + 1)
 
 
 def _parts(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes, val_routes):
-    """The arguments of two independent :func:`_train` calls, the experts' top nodes and the
+    """The arguments of two independent :func:`_epochs` trainings, the experts' top nodes and the
     shared deeper nodes, or None where the training is one piece.
 
     The shared networks never depend on the experts: they learn every pair's own route
     with weight 1 and are judged on it (see :func:`_cover_weights`, :func:`_weights`), so
     they are a plain regression of their own.  The experts' networks are coupled to one
-    another (which route each expert takes) but not to the shared ones.  Patience (a
-    warm start's stop on the mean validation loss of all networks) would couple the two,
-    so a training with patience stays one piece."""
+    another (which route each expert takes) but not to the shared ones.  Stopping early
+    (patience) is decided over both together, by :func:`_lockstep`."""
     m = x_train.shape[0]
     m_e = min(m, cfg.expert_nodes or m)
-    if cfg.experts < 2 or m_e >= m or cfg.patience:
+    if cfg.experts < 2 or m_e >= m:
         return None
     k_e = cfg.experts * m_e
     flat_e = flat_s = None
@@ -239,7 +295,7 @@ def _split_flat(flat, sizes, k, k_first):
     return np.concatenate(a), np.concatenate(b)
 
 
-def _merge(first, second, cfg, seconds):
+def _merge(first, second, seconds):
     """One model, curves and info from the experts' part and the shared part, the networks
     in :func:`network_layout`'s order (every expert's top nodes, then the shared ones)."""
     (ma, ca, ia), (mb, cb, ib) = first, second
@@ -361,9 +417,14 @@ def _val_loss_routes(model, xvr, yvr, vvalid, expert_t, expert, k_exp, xv, yv):
     return ((model.forward(xs) - ys) ** 2).mean(dim=(1, 2))
 
 
-def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=None, routes=None,
-           val_routes=None):
-    """x, y: (M, N, .) per-node tables; with ``cfg.experts`` K > 1 every node has K copies
+def _epochs(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=None, routes=None,
+            val_routes=None):
+    """One training as a generator, driven by :func:`_lockstep`: it yields (best validation
+    loss per network so far (None without a validation set), whether any network improved)
+    after its set-up and after every epoch, and is sent whether to stop; it returns
+    (model, curves, info).
+
+    x, y: (M, N, .) per-node tables; with ``cfg.experts`` K > 1 every node has K copies
     (network j * M + k), each pair is weighted towards the expert whose whole path fits it
     best (re-decided every epoch, starting from ``assign_init``): multiple-choice learning,
     so each expert learns one consistent route instead of the average of several.
@@ -420,18 +481,18 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=None
     best_val = torch.full((k,), math.inf)
     best_params = [p.clone() for p in model.params]
     best_epoch = torch.zeros(k, dtype=torch.int64)
-    since_best = 0
-    best_mean = math.inf
     if init_flat is not None and has_val:  # the warm start itself is the first candidate (epoch 0)
         if multi and val_routes is not None:  # judged as every later epoch is
             best_val = _val_loss_routes(model, xvr, yvr, vvalid, expert_t, expert, k_exp, xv, yv)
         else:
             best_val = _val_loss(model, xv, yv, expert_t, expert, k_exp)
-        best_mean = float(best_val.mean())
         warm_val = best_val.tolist()
     step = 0
+    stop = yield (best_val if has_val else None), False
     t0 = time.perf_counter()
     for epoch in range(cfg.max_epochs):
+        if stop:
+            break
         perm = torch.randperm(n, generator=gen)
         train_sum = torch.zeros(k)
         for s in range(steps_per_epoch):
@@ -463,22 +524,14 @@ def _train(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=None
                 val = _val_loss(model, xv, yv, expert_t, expert, k_exp)
             curves["val"].append(val.tolist())
             better = val < best_val
-            if cfg.patience_on_mean:
-                mean_val = float(torch.minimum(val, best_val).mean())
-                if mean_val < best_mean * (1 - 1e-3):
-                    best_mean, since_best = mean_val, 0
-                else:
-                    since_best += 1
             if bool(better.any()):
                 best_val = torch.where(better, val, best_val)
                 best_epoch = torch.where(better, epoch + 1, best_epoch)
                 for bp, p in zip(best_params, model.params):
                     bp[better] = p[better]
-                since_best = 0 if not cfg.patience_on_mean else since_best
-            elif not cfg.patience_on_mean:
-                since_best += 1
-            if cfg.patience and since_best >= cfg.patience:
-                break
+            stop = yield best_val, bool(better.any())
+        else:
+            stop = yield None, False
     seconds = time.perf_counter() - t0
     if has_val:
         for bp, p in zip(best_params, model.params):

@@ -193,3 +193,32 @@ def test_experts_and_shared_networks_train_apart_in_threads_with_the_same_bytes(
     other, _, _ = train_batched(x[:, :140], y2[:, :140], x[:, 140:], y2[:, 140:], cfg, init)
     for p, q in zip(one.params, other.params):
         assert torch.equal(p[:3], q[:3]) and not torch.equal(p[3], q[3])
+
+
+@pytest.mark.parametrize("on_mean", [False, True])
+def test_parts_stop_together_by_one_patience_rule_over_all_networks(on_mean):
+    """The experts' part and the shared part advance in lockstep and stop at the same epoch,
+    decided over all networks as for one batched model: recomputed here from the curves."""
+    x, y = _toy(k=3, n=160)
+    cfg = TrainConfig(hidden_layers=2, hidden_units=16, batch_size=20, lr=3e-2, max_epochs=200,
+                      patience=4, patience_on_mean=on_mean, seed=1, experts=2, expert_nodes=1)
+    init = np.arange(140) % 2
+    args = (x[:, :140], y[:, :140], x[:, 140:], y[:, 140:], cfg, init)
+    model, curves, info = train_batched(*args, threads=2)
+    other, curves1, info1 = train_batched(*args, threads=1)
+    assert torch.equal(model.flat, other.flat) and curves == curves1
+    val = np.asarray(curves["val"])  # (epochs, 4 networks), every part's rows of every epoch
+    assert val.shape == (info["epochs_run"], 4)
+    best = np.minimum.accumulate(val, axis=0)
+    since, best_mean, expected = 0, np.inf, cfg.max_epochs
+    for e in range(len(val)):
+        if on_mean:
+            gain = best[e].mean() < best_mean * (1 - 1e-3)
+            best_mean = best[e].mean() if gain else best_mean
+        else:
+            gain = e == 0 or bool((val[e] < best[e - 1]).any())
+        since = 0 if gain else since + 1
+        if since >= cfg.patience:
+            expected = e + 1
+            break
+    assert info["epochs_run"] == expected < cfg.max_epochs
