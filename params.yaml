@@ -49,7 +49,7 @@ train:
   experts: 8           # K hierarchies, each on its own one of every pair's valid routes; recall tries them
   expert_levels: 2     # ... each with its own top 2 levels (where routes part); deeper ones shared
   reuse: none          # warm: start from the previous model (and gate) when it has the same shape
-  warm_epochs: 30      # ... and train this many epochs, the learning rate decaying from warm_lr
+  warm_epochs: 60      # ... and train this many epochs, the learning rate decaying from warm_lr
   warm_patience: 10    # ... or stop sooner, after this many epochs without validation gain
   warm_lr: 0.001
 
