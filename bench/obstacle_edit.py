@@ -20,9 +20,9 @@ An edit that fails is recorded with its error and the others still run.
 After every edit the results so far are written to ``--out`` (the table) and
 beside it as ``.json``, so a run cut short keeps what it finished.  With
 ``--workdir DIR`` the base run is kept in DIR/base and reused by a later call
-with the same ``--pairs`` (e.g. to redo one edit); the edits always run the
-current code.  Prints a table and, as its last line, one JSON object with keys
-added, moved and removed.
+with the same ``--pairs`` and the same code (e.g. to redo one edit); a change of
+the code makes a new base.  Prints a table and, as its last line, one JSON
+object with keys added, moved and removed.
 """
 
 from __future__ import annotations
@@ -90,12 +90,25 @@ def make_base(base: Path, pairs: int) -> float:
 
 
 def _current_code(ws: Path) -> None:
-    """The project's current code in ``ws``: a kept base run may be older than the code, and
-    both runs of an edit measure the code as it is now (the edit makes every stage stale)."""
+    """The project's current code in ``ws``."""
     for name in ("pipeline", "stages"):
         shutil.rmtree(ws / name, ignore_errors=True)
         shutil.copytree(ROOT / name, ws / name, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / "dvc.yaml", ws)
+
+
+def _code_digest() -> str:
+    """md5 of the project's code (pipeline/, stages/, dvc.yaml): a kept base run is reused
+    only if it ran this code, so that both runs of an edit measure the code as it is and
+    find its compiled kernels in the copied numba caches (a first call compiles for
+    seconds, which a user's workspace pays once, not per edit)."""
+    import hashlib
+
+    h = hashlib.md5()
+    for f in sorted([*(ROOT / "pipeline").rglob("*.py"), *(ROOT / "stages").rglob("*.py"),
+                     ROOT / "dvc.yaml"]):
+        h.update(str(f.relative_to(ROOT)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
 
 
 def _edit(ws: Path, name: str) -> None:
@@ -149,8 +162,7 @@ def run_edit(base: Path, tmp: Path, name: str, cold_same_data: bool = True) -> d
     inc, fresh = tmp / f"{name}-incremental", tmp / f"{name}-fresh"
     for ws in (inc, fresh):
         shutil.rmtree(ws, ignore_errors=True)
-        shutil.copytree(base, ws, symlinks=True)
-        _current_code(ws)
+        shutil.copytree(base, ws, symlinks=True)  # its numba caches too: nothing recompiles
         _edit(ws, name)
     inc_s = _cli(inc, "run", "all")
     fresh_s = _cli(fresh, "run", "all", "--force")
@@ -244,13 +256,15 @@ def _save(results: dict, pairs: int, out: Path) -> None:
 def _base(work: Path, pairs: int) -> Path:
     """The finished base run, computed once (kept in ``work`` for a later call)."""
     base, done = work / "base", work / "base" / ".bench_done"
-    if done.is_file() and json.loads(done.read_text()).get("pairs") == pairs:
+    code = _code_digest()
+    kept = json.loads(done.read_text()) if done.is_file() else {}
+    if kept.get("pairs") == pairs and kept.get("code") == code:
         print(f"base run: reusing {base}", file=sys.stderr, flush=True)
         return base
     shutil.rmtree(base, ignore_errors=True)
     print(f"base run, {pairs} pairs ...", file=sys.stderr, flush=True)
     secs = make_base(base, pairs)
-    done.write_text(json.dumps({"pairs": pairs, "seconds": round(secs, 1)}))
+    done.write_text(json.dumps({"pairs": pairs, "code": code, "seconds": round(secs, 1)}))
     print(f"base run: {secs:.1f} s", file=sys.stderr, flush=True)
     return base
 
