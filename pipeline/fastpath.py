@@ -107,19 +107,40 @@ def _net_of(node, expert, n_experts, m_e):
 
 
 @njit(cache=True, nogil=True)
-def _recall_levels(W, b, expert, n_experts, m_e, depth, lvl_from, lvl_to, lo, hi, pts, x, h0,
-                   h1):
-    """Fill the points of levels lvl_from..lvl_to of pts (2^depth + 1, dim) that lie inside
-    pts[lo..hi] with expert ``expert``'s hierarchical recall (the span's ends and the
-    levels above already set; the whole path: lo = 0, hi = 2^depth)."""
+def _recall_levels(W, b, expert, n_experts, m_e, depth, lvl_from, lvl_to, pts, x, h0, h1):
+    """Fill the points of levels lvl_from..lvl_to of pts (2^depth + 1, dim) with expert
+    ``expert``'s hierarchical recall (pts[0], pts[-1] and the levels above already set)."""
+    dim = pts.shape[1]
     m = 1 << depth
     for level in range(lvl_from, lvl_to + 1):
         n = 1 << (level - 1)
         step = m // n
+        for i in range(n):
+            ia = i * step
+            ib = ia + step
+            t = ia + step // 2
+            for c in range(dim):
+                x[c] = pts[ia, c]
+                x[dim + c] = pts[ib, c]
+            node = n + i  # heap order, 1-based
+            net = expert * m_e + node - 1 if node <= m_e else n_experts * m_e + node - 1 - m_e
+            y = _net(net, x, W, b, 2 * dim, dim, h0, h1)
+            for c in range(dim):
+                pts[t, c] = 0.5 * (x[c] + x[dim + c]) + y[c]
+
+
+@njit(cache=True, nogil=True)
+def _recall_span(W, b, n_experts, m_e, depth, lvl_from, lo, hi, pts, x, h0, h1):
+    """:func:`_recall_levels` from level lvl_from down, for the points inside pts[lo..hi] only
+    (a segment of the path whose ends are set; its nodes are the shared ones)."""
+    m = 1 << depth
+    for level in range(lvl_from, depth + 1):
+        n = 1 << (level - 1)
+        step = m // n
         for i in range(lo // step, hi // step):
             ia = i * step
-            _node_point(W, b, _net_of(n + i, expert, n_experts, m_e), ia, ia + step,
-                        ia + step // 2, pts, x, h0, h1)
+            _node_point(W, b, _net_of(n + i, 0, n_experts, m_e), ia, ia + step, ia + step // 2,
+                        pts, x, h0, h1)
 
 
 @njit(cache=True, nogil=True)
@@ -177,8 +198,7 @@ def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, 
                 e = order[r]
                 _node_point(W, b, _net_of(n_seg + sgi, e, n_experts, m_e), lo, lo + span,
                             lo + span // 2, pts, x, h0, h1)
-                _recall_levels(W, b, e, n_experts, m_e, depth, top + 1, depth, lo, lo + span,
-                               pts, x, h0, h1)
+                _recall_span(W, b, n_experts, m_e, depth, top + 1, lo, lo + span, pts, x, h0, h1)
                 if _span_free(pts, pts64, lo, lo + span, low, high, box_lo, box_hi, sph_c,
                               sph_r2):
                     found = True
@@ -332,7 +352,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     else:
         coarse = np.empty(n_experts)
         for e in range(n_experts):
-            _recall_levels(W, b, e, n_experts, m_e, depth, 1, top, 0, m, cand[e], x, h0, h1)
+            _recall_levels(W, b, e, n_experts, m_e, depth, 1, top, cand[e], x, h0, h1)
             coarse[e] = _coarse_length(cand[e], m >> top)
         order = np.argsort(coarse)
     pts64 = np.empty((m + 1, dim))
@@ -340,8 +360,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     best_len = np.inf
     for r in range(n_experts):
         e = order[r]
-        _recall_levels(W, b, e, n_experts, m_e, depth, top + 1, depth, 0, m, cand[e], x, h0,
-                       h1)
+        _recall_levels(W, b, e, n_experts, m_e, depth, top + 1, depth, cand[e], x, h0, h1)
         for v in range(m + 1):
             for c in range(dim):
                 pts64[v, c] = cand[e, v, c]
