@@ -212,10 +212,10 @@ def _lockstep(gens, cfg, threads):
         pool = ThreadPoolExecutor(len(gens) - 1, initializer=_thread_setup)
     try:
         def step(stop):
-            futures = [pool.submit(_advance, g, stop) for g in gens[1:]] if pool else []
-            out = [_advance(gens[0], stop)]
-            out += [f.result() for f in futures] if pool else [_advance(g, stop) for g in gens[1:]]
-            return out
+            if pool is None:
+                return [_advance(g, stop) for g in gens]
+            futures = [pool.submit(_advance, g, stop) for g in gens[1:]]
+            return [_advance(gens[0], stop)] + [f.result() for f in futures]
 
         out = step(None)  # set-up: each part's best validation losses before any epoch
         best = [v for _, (v, _) in out]
@@ -284,15 +284,12 @@ def _parts(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes, 
 
 def _split_flat(flat, sizes, k, k_first):
     """A flat parameter vector of k networks (BatchedMLP's order) as the vectors of networks
-    [:k_first] and [k_first:]."""
-    a, b, o = [], [], 0
-    for n_in, n_out in zip(sizes, sizes[1:]):
-        for per in (n_in * n_out, n_out):
-            block = flat[o:o + k * per].reshape(k, per)
-            a.append(block[:k_first].ravel())
-            b.append(block[k_first:].ravel())
-            o += k * per
-    return np.concatenate(a), np.concatenate(b)
+    [:k_first] and [k_first:], read through BatchedMLP's own per-layer views."""
+    full = BatchedMLP(k, sizes[0], sizes[-1], len(sizes) - 2, sizes[1],
+                      generator=torch.Generator())  # every weight is overwritten
+    full.flat.copy_(torch.as_tensor(flat))
+    return tuple(torch.cat([p[part].reshape(-1) for p in full.params]).numpy()
+                 for part in (slice(0, k_first), slice(k_first, None)))
 
 
 def _merge(first, second, seconds):
