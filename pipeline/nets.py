@@ -100,8 +100,8 @@ class BatchedMLP:
             torch.bmm(acts[i].transpose(1, 2), d, out=self.grads[2 * i])
             torch.sum(d, dim=1, keepdim=True, out=self.grads[2 * i + 1])
             if i > 0:
-                d = torch.bmm(d, self.params[2 * i].transpose(1, 2))
-                d.mul_(acts[i] > 0)
+                d = torch.ops.aten.threshold_backward(
+                    torch.bmm(d, self.params[2 * i].transpose(1, 2)), acts[i], 0.0)  # ReLU's gate
 
     def forward_np(self, x: np.ndarray) -> np.ndarray:
         """Forward on a numpy array (K, B, in) -> (K, B, out), no gradients."""
@@ -155,29 +155,30 @@ def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=
     lowest validation loss (the last epoch if there is no validation set), so
     the epoch count is chosen by validation loss, per network.
 
-    With experts over only the top nodes, the experts' networks and the shared deeper
-    ones are two independent trainings (:func:`_parts`), each with its own seed; with
-    ``threads`` >= 2 they run side by side in two threads (torch releases the GIL in its
-    kernels).  They advance one epoch at a time in lockstep, and one rule, on all networks'
-    validation losses, decides when to stop (:func:`_lockstep`), so patience means what it
-    means for one piece.  Either way each part runs the same operations in the same order,
-    so the result never depends on ``threads``.
+    The networks are trained in two groups (:func:`_groups`), each one batched model, which
+    with ``threads`` >= 2 run side by side in two threads (torch releases the GIL in its
+    kernels).  A group holds whole units of the training: every expert's own networks (with
+    routes the experts are independent), or all experts together (winner-takes-all couples
+    them), and single shared networks, balanced by count.  Where the experts cover only the
+    top nodes, the shared deeper networks are a training of their own (seed + 2: they learn
+    every pair's own route and never depend on the experts), so each network draws its
+    initial weights and its mini-batch order from its own training's seed whichever group
+    it is in.  Every network's arithmetic is its own (the batched products and Adam act per
+    network), so the groups change the wall time, not the numbers.  The groups advance one
+    epoch at a time in lockstep, and one rule, on all networks' validation losses, decides
+    when to stop (:func:`_lockstep`).  The groups do not depend on ``threads``: with one
+    thread they run one after the other, so the result never depends on it.
     """
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny matrices: one thread is faster, and results never depend on it
     torch.set_flush_denormal(True)  # Adam's tiny second moments: denormals are slow
     try:
         with torch.no_grad():
-            parts = _parts(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes,
-                           val_routes)
-            if parts is None:
-                parts = [(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes,
-                          val_routes)]
+            groups = _groups(x_train, y_train, cfg, assign_init, init_flat, routes)
             t0 = time.perf_counter()
-            done = _lockstep([_epochs(*a) for a in parts], cfg, threads)
-            if len(done) == 1:
-                return done[0]
-            return _merge(*done, time.perf_counter() - t0)
+            done = _lockstep([_epochs(x_train, y_train, x_val, y_val, cfg, g, routes=routes,
+                                      val_routes=val_routes) for g in groups], cfg, threads)
+            return _merge(groups, done, time.perf_counter() - t0, cfg, x_train.shape[0])
     finally:
         torch.set_num_threads(prev_threads)
         torch.set_flush_denormal(False)
@@ -245,68 +246,170 @@ def _lockstep(gens, cfg, threads):
 
 
 SHARED_SEED_OFFSET = 2  # the shared networks' own seed: cfg.seed + 2 (the gate has cfg.seed + 1)
+GROUPS = 2  # the networks train in this many batched models, one per thread where there are two
 
 
-def _parts(x_train, y_train, x_val, y_val, cfg, assign_init, init_flat, routes, val_routes):
-    """The arguments of two independent :func:`_epochs` trainings, the experts' top nodes and the
-    shared deeper nodes, or None where the training is one piece.
+@dataclass
+class _Group:
+    """Some networks of a training, trained as one batched model (:func:`_groups`)."""
+    nets: np.ndarray      # their places in network_layout's order, ascending
+    node: np.ndarray      # each one's node (0-based, heap order)
+    expert: np.ndarray    # each one's expert, or -1 where shared
+    stream: np.ndarray    # each one's training (index into ``gens``): its mini-batch order
+    gens: list            # each training's generator, as it stands after the initial weights
+    init: torch.Tensor    # the group's flat parameters: initial weights, or the warm start's
+    warm: bool
+    assign_init: object   # (N,) first expert of each pair, or None
 
-    The shared networks never depend on the experts: they learn every pair's own route
-    with weight 1 and are judged on it (see :func:`_cover_weights`, :func:`_weights`), so
-    they are a plain regression of their own.  The experts' networks are coupled to one
-    another (which route each expert takes) but not to the shared ones.  Stopping early
-    (patience) is decided over both together, by :func:`_lockstep`."""
-    m = x_train.shape[0]
+
+def _groups(x_train, y_train, cfg, assign_init, init_flat, routes):
+    """The networks of one training (network_layout's order) in :data:`GROUPS` groups of whole
+    units, balanced by the number of networks.
+
+    The random draws are those of the trainings themselves: where the experts cover only
+    the top nodes, the experts' networks are one training (seed ``cfg.seed``) and the
+    shared deeper ones another (seed + SHARED_SEED_OFFSET); otherwise all are one
+    (``cfg.seed``).  Each training draws its networks' initial weights (one BatchedMLP)
+    and then one permutation per epoch from its own generator; a group takes its
+    networks' weights and a copy of the generator of every training it holds networks of.
+
+    Units that must share one batched model: all experts where winner-takes-all couples
+    them (no routes, or ``cover`` < 1: each pair goes to the one expert that fits it
+    best), else each expert's own networks (its route is chosen on all of them); every
+    shared network (and every network of a plain regression) is a unit of its own."""
+    m, n, n_in = x_train.shape
+    n_out = y_train.shape[2]
+    k_exp = cfg.experts
     m_e = min(m, cfg.expert_nodes or m)
-    if cfg.experts < 2 or m_e >= m:
-        return None
-    k_e = cfg.experts * m_e
-    flat_e = flat_s = None
-    if init_flat is not None:
-        sizes = [x_train.shape[2]] + [cfg.hidden_units] * cfg.hidden_layers + [y_train.shape[2]]
-        flat_e, flat_s = _split_flat(np.asarray(init_flat, dtype=np.float32).reshape(-1), sizes,
-                                     k_e + m - m_e, k_e)
+    node, expert = network_layout(m, k_exp, m_e)
+    k = len(node)
+    sizes = [n_in] + [cfg.hidden_units] * cfg.hidden_layers + [n_out]
+    split = k_exp > 1 and m_e < m  # experts' and shared networks: two trainings
+    trainings = ([(cfg.seed, np.flatnonzero(expert >= 0)),
+                  (cfg.seed + SHARED_SEED_OFFSET, np.flatnonzero(expert < 0))] if split
+                 else [(cfg.seed, np.arange(k))])
+    init = torch.empty(k, sum(math.prod(sh[1:]) for sh in _shapes(sizes)))
+    stream = np.zeros(k, dtype=np.int64)
+    gens = []
+    for t, (seed, members) in enumerate(trainings):
+        gen = torch.Generator().manual_seed(seed)
+        first = BatchedMLP(len(members), n_in, n_out, cfg.hidden_layers, cfg.hidden_units,
+                           generator=gen)
+        init[torch.as_tensor(members)] = _per_net(first)
+        stream[members] = t
+        gens.append(gen)
+    warm = init_flat is not None
+    if warm:  # every parameter from an earlier model of this shape
+        full = _from_flat(np.asarray(init_flat, dtype=np.float32).reshape(-1), sizes, k)
+        init = _per_net(full)
+        if assign_init is None and k_exp > 1:  # each pair to the warm expert that fits it best
+            own = expert >= 0
+            xt = torch.as_tensor(x_train[node], dtype=torch.float32)
+            yt = torch.as_tensor(y_train[node], dtype=torch.float32)
+            errs = _pair_errors(_subset(full, np.flatnonzero(own)), xt[own], yt[own],
+                                torch.as_tensor(expert[own]), k_exp)
+            assign_init = errs.argmin(dim=0)
+    coupled = k_exp > 1 and (routes is None or cfg.cover < 1.0)
+    units = []
+    if coupled:
+        units.append(np.flatnonzero(expert >= 0))
+    elif k_exp > 1:
+        units += [np.flatnonzero(expert == j) for j in range(k_exp)]
+    units += [np.array([i]) for i in np.flatnonzero(expert < 0 if k_exp > 1 else expert >= -1)]
+    bins = [[] for _ in range(GROUPS)]
+    for u in sorted(units, key=lambda u: (-len(u), u[0])):  # largest first, into the emptier bin
+        min(bins, key=lambda b: sum(map(len, b))).append(u)
+    out = []
+    for b in bins:
+        if not b:
+            continue
+        nets = np.sort(np.concatenate(b))
+        used = sorted(set(stream[nets].tolist()))
+        local = {t: i for i, t in enumerate(used)}
+        copies = []
+        for t in used:
+            g = torch.Generator()
+            g.set_state(gens[t].get_state())
+            copies.append(g)
+        out.append(_Group(nets=nets, node=node[nets], expert=expert[nets],
+                          stream=np.array([local[t] for t in stream[nets]], dtype=np.int64),
+                          gens=copies, init=_to_flat(init[torch.as_tensor(nets)], sizes),
+                          warm=warm, assign_init=assign_init))
+    return out
 
-    def rows(a, sl):
-        return None if a is None else a[sl]
 
-    top, deep = slice(0, m_e), slice(m_e, m)
-    r_e = None if routes is None else (routes[0][:, top], routes[1][:, top], *routes[2:])
-    v_e = None if val_routes is None else (val_routes[0][:, top], val_routes[1][:, top],
-                                           *val_routes[2:])
-    cfg_s = dataclasses.replace(cfg, experts=1, expert_nodes=0,
-                                seed=cfg.seed + SHARED_SEED_OFFSET)
-    return ((x_train[top], y_train[top], rows(x_val, top), rows(y_val, top), cfg, assign_init,
-             flat_e, r_e, v_e),
-            (x_train[deep], y_train[deep], rows(x_val, deep), rows(y_val, deep), cfg_s, None,
-             flat_s, None, None))
+def _shapes(sizes, k=1):
+    """BatchedMLP's parameter shapes, layer by layer: weight (k, a, b), bias (k, 1, b)."""
+    out = []
+    for a, b in zip(sizes, sizes[1:]):
+        out += [(k, a, b), (k, 1, b)]
+    return out
 
 
-def _split_flat(flat, sizes, k, k_first):
-    """A flat parameter vector of k networks (BatchedMLP's order) as the vectors of networks
-    [:k_first] and [k_first:], read through BatchedMLP's own per-layer views."""
-    full = BatchedMLP(k, sizes[0], sizes[-1], len(sizes) - 2, sizes[1],
-                      generator=torch.Generator())  # every weight is overwritten
-    full.flat.copy_(torch.as_tensor(flat))
-    return tuple(torch.cat([p[part].reshape(-1) for p in full.params]).numpy()
-                 for part in (slice(0, k_first), slice(k_first, None)))
+def _per_net(model) -> torch.Tensor:
+    """(k, params of one network): each network's parameters in one row."""
+    return torch.cat([p.reshape(model.k, -1) for p in model.params], dim=1)
 
 
-def _merge(first, second, seconds):
-    """One model, curves and info from the experts' part and the shared part, the networks
-    in :func:`network_layout`'s order (every expert's top nodes, then the shared ones)."""
-    (ma, ca, ia), (mb, cb, ib) = first, second
-    model = BatchedMLP(ma.k + mb.k, ma.sizes[0], ma.sizes[-1], len(ma.sizes) - 2, ma.sizes[1],
+def _to_flat(rows: torch.Tensor, sizes) -> torch.Tensor:
+    """The inverse of :func:`_per_net`: rows (k, params of one network) as BatchedMLP's flat
+    vector (layer by layer, every network's weights of the layer together)."""
+    k = rows.shape[0]
+    out, o = [], 0
+    for sh in _shapes(sizes):
+        n = math.prod(sh[1:])
+        out.append(rows[:, o:o + n].reshape(-1))
+        o += n
+    return torch.cat(out)
+
+
+def _from_flat(flat, sizes, k) -> "BatchedMLP":
+    model = BatchedMLP(k, sizes[0], sizes[-1], len(sizes) - 2, sizes[1],
                        generator=torch.Generator())  # every weight is overwritten
-    for p, pa_, pb in zip(model.params, ma.params, mb.params):
-        p.copy_(torch.cat([pa_, pb]))
-    curves = {"epoch": ca["epoch"],
-              "train": [a + b for a, b in zip(ca["train"], cb["train"])],
-              "val": [a + b for a, b in zip(ca["val"], cb["val"])]}
-    info = {**ia, "best_epochs": ia["best_epochs"] + ib["best_epochs"],
-            "best_epoch": max(ia["best_epoch"], ib["best_epoch"]), "train_seconds": seconds}
-    if "warm_start_val" in ia:
-        info["warm_start_val"] = ia["warm_start_val"] + ib["warm_start_val"]
+    model.flat.copy_(torch.as_tensor(flat))
+    return model
+
+
+def _subset(model, nets) -> "BatchedMLP":
+    """The networks ``nets`` of ``model`` as a BatchedMLP of their own (a copy)."""
+    s = model.sizes
+    return _from_flat(_to_flat(_per_net(model)[torch.as_tensor(nets)], s), s, len(nets))
+
+
+def _merge(groups, done, seconds, cfg, m):
+    """One model, curves and info from the groups' results, the networks in
+    :func:`network_layout`'s order."""
+    k = sum(len(g.nets) for g in groups)
+    first = done[0][0]
+    sizes = first.sizes
+    rows = torch.empty(k, _per_net(first).shape[1])
+    for g, (mdl, _, _) in zip(groups, done):
+        rows[torch.as_tensor(g.nets)] = _per_net(mdl)
+    model = _from_flat(_to_flat(rows, sizes), sizes, k)
+
+    def scatter(values_of):
+        out = [None] * k
+        for g, res in zip(groups, done):
+            for net, v in zip(g.nets.tolist(), values_of(res)):
+                out[net] = v
+        return out
+
+    c0 = done[0][1]
+    curves = {"epoch": c0["epoch"],
+              "train": [scatter(lambda r, e=e: r[1]["train"][e]) for e in range(len(c0["epoch"]))],
+              "val": [scatter(lambda r, e=e: r[1]["val"][e]) for e in range(len(c0["val"]))]}
+    infos = [r[2] for r in done]
+    best_epochs = scatter(lambda r: r[2]["best_epochs"])
+    with_experts = [i for g, i in zip(groups, infos) if (g.expert >= 0).any()] or infos
+    info = {**with_experts[0], "best_epochs": best_epochs, "best_epoch": max(best_epochs),
+            "train_seconds": seconds, "experts": cfg.experts, "expert_nodes": min(m, cfg.expert_nodes or m)}
+    route_best = [i["route_best"] for i in with_experts if i.get("route_best") is not None]
+    if route_best:  # every expert's nearest valid route, from the group that holds it
+        assign = torch.stack(route_best).min(dim=0).values.argmin(dim=0)
+        info["expert_pairs"] = torch.bincount(assign, minlength=cfg.experts).tolist()
+    info.pop("route_best", None)
+    if "warm_start_val" in infos[0]:
+        info["warm_start_val"] = scatter(lambda r: r[2]["warm_start_val"])
     return model, curves, info
 
 
@@ -363,7 +466,8 @@ def _cover_weights(assign, expert, cover):
 
 
 def _val_loss(model, xv, yv, expert_t, expert, k_exp):
-    """Per network, the validation MSE (an expert's networks on the pairs its expert wins)."""
+    """Per network, the validation MSE (an expert's networks on the pairs its expert wins; a
+    shared network on all pairs)."""
     sq = ((model.forward(xv) - yv) ** 2).mean(dim=2)  # (K*M, Nv)
     if k_exp == 1:
         return sq.mean(dim=1)
@@ -371,26 +475,75 @@ def _val_loss(model, xv, yv, expert_t, expert, k_exp):
     wv = _weights(won, expert, k_exp, 0.0)
     n_won = wv.sum(dim=1)
     # an expert that wins no validation pair is judged on all of them
-    return torch.where(n_won > 0, (sq * wv).sum(dim=1) / n_won.clamp(min=1.0), sq.mean(dim=1))
+    val = torch.where(n_won > 0, (sq * wv).sum(dim=1) / n_won.clamp(min=1.0), sq.mean(dim=1))
+    return torch.where(expert_t < 0, sq.mean(dim=1), val)
 
 
-def _route_errors(model, xr, yr, valid, expert_t, k_exp):
-    """(K, R, N) teacher-forced error of each expert on each alternative route of each pair
-    (inf where the pair has no such route); xr, yr: (R, nets, N, .) tables of every network.
-    Only the experts' own networks run, on all routes at once."""
-    own = torch.nonzero(expert_t >= 0).flatten()
-    r, _, n, _ = xr.shape
-    x = xr[:, own].permute(1, 0, 2, 3).reshape(len(own), r * n, -1)
-    y = yr[:, own].permute(1, 0, 2, 3).reshape(len(own), r * n, -1)
+class _RouteTable:
+    """Every valid route of every pair, laid out once for the experts' own networks, so that
+    the errors of all experts on all routes (:meth:`errors`, at every re-pick and every
+    validation) cost one forward pass over the rows that differ, with no copies.
+
+    xr, yr: (R, nets, N, .) tables of every network, valid (R, N).  Only valid (route, pair)
+    rows run; a network whose inputs are the same on every valid route (N1's are the pair's
+    start and goal) runs once per pair, its output compared with every route's target.
+    Each row's arithmetic is that of a forward pass over all routes, so the errors are
+    the same numbers, computed on fewer rows."""
+
+    def __init__(self, xr, yr, valid, expert_t):
+        r, _, n, _ = xr.shape
+        self.r, self.n = r, n
+        self.valid = valid
+        own = torch.nonzero(expert_t >= 0).flatten()
+        vx = valid[:, None, :, None].expand(-1, len(own), -1, xr.shape[3])
+        same = ((xr[:, own] == xr[:1, own]) | ~vx).all(dim=3).all(dim=2).all(dim=0)
+        self.own, self.ex = own, expert_t[own]
+        self.once = own[same]     # inputs the same on every route: one row per pair
+        self.each = own[~same]    # one row per valid (route, pair)
+        self.pos_once = torch.nonzero(same).flatten()   # their places among ``own``
+        self.pos_each = torch.nonzero(~same).flatten()
+        self.rows = torch.nonzero(valid.reshape(-1)).flatten()  # valid rows of (R * N)
+
+        def flat(t, nets):
+            return t[:, nets].permute(1, 0, 2, 3).reshape(len(nets), r * n, t.shape[3])[:, self.rows]
+
+        self.x_once = xr[0, self.once].contiguous()
+        self.y_once = yr[:, self.once].permute(1, 0, 2, 3).contiguous()  # (nets, R, N, out)
+        self.x_each = flat(xr, self.each).contiguous()
+        self.y_each = flat(yr, self.each).contiguous()
+
+    def squared(self, model):
+        """(own nets, R, N, out) squared errors of the experts' networks on every route (only
+        valid rows are meaningful)."""
+        out = self.y_once.shape[3] if len(self.once) else self.y_each.shape[2]
+        sq = torch.zeros(len(self.own), self.r * self.n, out)
+        if len(self.once):
+            pred = _forward_nets(model, self.x_once, self.once)  # (nets, N, out)
+            sq[self.pos_once] = ((pred[:, None] - self.y_once) ** 2).reshape(len(self.once),
+                                                                           self.r * self.n, out)
+        if len(self.each):
+            pred = _forward_nets(model, self.x_each, self.each)  # (nets, valid rows, out)
+            sq[self.pos_each[:, None], self.rows[None, :]] = (pred - self.y_each) ** 2
+        return sq.reshape(len(self.own), self.r, self.n, out)
+
+    def errors(self, model, k_exp, sq=None):
+        """(K, R, N) teacher-forced error of each expert on each route of each pair, summed over
+        the expert's own networks (inf where the pair has no such route)."""
+        err = (self.squared(model) if sq is None else sq).mean(dim=3)
+        none = torch.full(err.shape[1:], math.inf)  # an expert of another group: never nearest
+        err = torch.stack([err[self.ex == j].sum(dim=0) if bool((self.ex == j).any()) else none
+                           for j in range(k_exp)])  # (K, R, N)
+        return torch.where(self.valid[None], err, torch.full_like(err, math.inf))
+
+
+def _forward_nets(model, x, nets):
+    """Forward pass of the networks ``nets`` of ``model`` only: x (len(nets), B, in)."""
     last = model.n_layers - 1
     for i in range(model.n_layers):
-        x = torch.baddbmm(model.params[2 * i + 1][own], x, model.params[2 * i][own])
+        x = torch.baddbmm(model.params[2 * i + 1][nets], x, model.params[2 * i][nets])
         if i < last:
             x = torch.relu(x)
-    err = ((x - y) ** 2).mean(dim=2).reshape(len(own), r, n)
-    ex = expert_t[own]
-    err = torch.stack([err[ex == j].sum(dim=0) for j in range(k_exp)])  # (K, R, N)
-    return torch.where(valid[None], err, torch.full_like(err, math.inf))
+    return x
 
 
 def _gather_routes(xr, pick, expert, base):
@@ -405,17 +558,23 @@ def _gather_routes(xr, pick, expert, base):
     return out
 
 
-def _val_loss_routes(model, xvr, yvr, vvalid, expert_t, expert, k_exp, xv, yv):
+def _val_loss_routes(model, table, expert_t, k_exp, xv, yv):
     """Per network, validation MSE on the valid route nearest each expert's recall (shared
-    networks: the primary route)."""
-    rerr = _route_errors(model, xvr, yvr, vvalid, expert_t, k_exp)
-    pick = rerr.argmin(dim=1)
-    xs, ys = _gather_routes(xvr, pick, expert, xv), _gather_routes(yvr, pick, expert, yv)
-    return ((model.forward(xs) - ys) ** 2).mean(dim=(1, 2))
+    networks: the primary route), from one pass over the routes (:class:`_RouteTable`)."""
+    sq = table.squared(model)  # (own, R, N, out)
+    pick = table.errors(model, k_exp, sq).argmin(dim=1)  # (K, N)
+    cols = torch.arange(sq.shape[2])
+    val = torch.empty(len(expert_t))
+    val[table.own] = sq[torch.arange(len(table.own))[:, None], pick[table.ex],
+                        cols[None, :]].mean(dim=(1, 2))
+    shared = torch.nonzero(expert_t < 0).flatten()
+    if len(shared):
+        val[shared] = ((_forward_nets(model, xv[shared], shared) - yv[shared]) ** 2
+                       ).mean(dim=2).mean(dim=1)
+    return val
 
 
-def _epochs(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=None, routes=None,
-            val_routes=None):
+def _epochs(x_train, y_train, x_val, y_val, cfg, group, routes=None, val_routes=None):
     """One training as a generator, driven by :func:`_lockstep`: it yields (best validation
     loss per network so far (None without a validation set), whether any network improved)
     after its set-up and after every epoch, and is sent whether to stop; it returns
@@ -435,32 +594,32 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=Non
     k_exp = cfg.experts
     m, n, n_in = x_train.shape
     n_out = y_train.shape[2]
-    m_e = min(m, cfg.expert_nodes or m)
-    node, expert = network_layout(m, k_exp, m_e)
+    node, expert = group.node, group.expert
     k = len(node)
     expert_t = torch.as_tensor(expert)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    model = BatchedMLP(k, n_in, n_out, cfg.hidden_layers, cfg.hidden_units, generator=gen)
+    own = expert >= 0
+    has_experts = k_exp > 1 and bool(own.any())
+    model = BatchedMLP(k, n_in, n_out, cfg.hidden_layers, cfg.hidden_units,
+                       generator=torch.Generator())  # every weight is overwritten
+    model.flat.copy_(group.init)
+    assign_init = group.assign_init
     xt = torch.as_tensor(x_train[node], dtype=torch.float32)
     yt = torch.as_tensor(y_train[node], dtype=torch.float32)
-    if init_flat is not None:  # warm start: every parameter from an earlier model of this shape
-        model.flat.copy_(torch.as_tensor(np.asarray(init_flat, dtype=np.float32).reshape(-1)))
-        if assign_init is None and k_exp > 1:  # each pair to the warm expert that fits it best
-            assign_init = _pair_errors(model, xt, yt, expert_t, k_exp).argmin(dim=0)
     has_val = x_val is not None and x_val.shape[1] > 0
     xv = torch.as_tensor(x_val[node], dtype=torch.float32) if has_val else None
     yv = torch.as_tensor(y_val[node], dtype=torch.float32) if has_val else None
     assign = (torch.as_tensor(assign_init, dtype=torch.int64) if assign_init is not None
               else torch.zeros(n, dtype=torch.int64))
     w = _weights(assign, expert, k_exp, cfg.relax)
-    multi = routes is not None and k_exp > 1
+    multi = routes is not None and has_experts
     if multi:  # every expert learns, on every pair, the valid route nearest its own recall
         xr = torch.as_tensor(routes[0][:, node], dtype=torch.float32)
         yr = torch.as_tensor(routes[1][:, node], dtype=torch.float32)
         valid = torch.as_tensor(routes[2])
         pick = torch.as_tensor(routes[3], dtype=torch.int64)  # (K, N) first choice per expert
-        if init_flat is not None:  # a warm start: each expert's nearest route by its own weights
-            pick = _route_errors(model, xr, yr, valid, expert_t, k_exp).argmin(dim=1)
+        table = _RouteTable(xr, yr, valid, expert_t)
+        if group.warm:  # a warm start: each expert's nearest route by its own weights
+            pick = table.errors(model, k_exp).argmin(dim=1)
         xt0, yt0 = xt, yt
         xt, yt = _gather_routes(xr, pick, expert, xt0), _gather_routes(yr, pick, expert, yt0)
         w = _cover_weights(torch.as_tensor(assign_init if assign_init is not None
@@ -468,7 +627,17 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=Non
         if has_val and val_routes is not None:
             xvr = torch.as_tensor(val_routes[0][:, node], dtype=torch.float32)
             yvr = torch.as_tensor(val_routes[1][:, node], dtype=torch.float32)
-            vvalid = torch.as_tensor(val_routes[2])
+            vtable = _RouteTable(xvr, yvr, torch.as_tensor(val_routes[2]), expert_t)
+    route_best = None
+
+    def validation():
+        if multi and val_routes is not None:
+            return _val_loss_routes(model, vtable, expert_t, k_exp, xv, yv)
+        return _val_loss(model, xv, yv, expert_t, expert, k_exp)
+
+    single = len(group.gens) == 1
+    stream = torch.as_tensor(group.stream)
+    nets_col = torch.arange(k)[:, None]
     opt = Adam(model.flat, model.grad, cfg.lr)
     steps_per_epoch = max(1, math.ceil(n / cfg.batch_size))
     total_steps = steps_per_epoch * cfg.max_epochs
@@ -478,11 +647,8 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=Non
     best_val = torch.full((k,), math.inf)
     best_params = [p.clone() for p in model.params]
     best_epoch = torch.zeros(k, dtype=torch.int64)
-    if init_flat is not None and has_val:  # the warm start itself is the first candidate (epoch 0)
-        if multi and val_routes is not None:  # judged as every later epoch is
-            best_val = _val_loss_routes(model, xvr, yvr, vvalid, expert_t, expert, k_exp, xv, yv)
-        else:
-            best_val = _val_loss(model, xv, yv, expert_t, expert, k_exp)
+    if group.warm and has_val:  # the warm start itself is the first candidate (epoch 0),
+        best_val = validation()  # judged as every later epoch is
         warm_val = best_val.tolist()
     step = 0
     stop = yield (best_val if has_val else None), False
@@ -490,35 +656,37 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=Non
     for epoch in range(cfg.max_epochs):
         if stop:
             break
-        perm = torch.randperm(n, generator=gen)
+        perms = [torch.randperm(n, generator=g) for g in group.gens]  # each training's order
         train_sum = torch.zeros(k)
+        if single:
+            xp, yp, wp = xt[:, perms[0]], yt[:, perms[0]], w[:, perms[0], None]
+        else:  # each network in its own training's order
+            order = torch.stack(perms)[stream]
+            xp, yp, wp = xt[nets_col, order], yt[nets_col, order], w[nets_col, order][..., None]
         for s in range(steps_per_epoch):
-            idx = perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]
-            x, y, wb = xt[:, idx], yt[:, idx], w[:, idx, None]
+            rows = slice(s * cfg.batch_size, (s + 1) * cfg.batch_size)
+            x, y, wb = xp[:, rows], yp[:, rows], wp[:, rows]
             pred, acts = model.forward(x, keep=True)
             err = pred - y
             train_sum += (wb * err * err).sum(dim=(1, 2)) / n_out
-            model.backward(acts, err * wb * (2.0 / (len(idx) * n_out)))  # d(sum of per-net MSE)
+            model.backward(acts, err * wb * (2.0 / (x.shape[1] * n_out)))  # d(sum of per-net MSE)
             lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total_steps)) if cfg.lr_decay else None
             opt.step(lr)
             step += 1
         if multi:
             if (epoch + 1) % max(1, cfg.repick_every) == 0 or epoch + 1 == cfg.max_epochs:
-                rerr = _route_errors(model, xr, yr, valid, expert_t, k_exp)
-                best, pick = rerr.min(dim=1)
+                route_best, pick = table.errors(model, k_exp).min(dim=1)
+                best = route_best
                 xt, yt = _gather_routes(xr, pick, expert, xt0), _gather_routes(yr, pick, expert, yt0)
                 assign = best.argmin(dim=0)  # the expert nearest any valid route of the pair
                 w = _cover_weights(assign, expert, cfg.cover)
-        elif k_exp > 1:  # winner takes all, decided on the expert's whole part of the path
+        elif has_experts:  # winner takes all, decided on the expert's whole part of the path
             assign = _pair_errors(model, xt, yt, expert_t, k_exp).argmin(dim=0)
             w = _weights(assign, expert, k_exp, cfg.relax)
         curves["epoch"].append(epoch + 1)
         curves["train"].append((train_sum / w.sum(dim=1)).tolist())
         if has_val:
-            if multi and val_routes is not None:
-                val = _val_loss_routes(model, xvr, yvr, vvalid, expert_t, expert, k_exp, xv, yv)
-            else:
-                val = _val_loss(model, xv, yv, expert_t, expert, k_exp)
+            val = validation()
             curves["val"].append(val.tolist())
             better = val < best_val
             if bool(better.any()):
@@ -539,8 +707,8 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, assign_init=None, init_flat=Non
     share = torch.bincount(assign, minlength=k_exp).tolist()
     info = {"epochs_run": len(curves["epoch"]), "best_epoch": max(best_epochs),
             "best_epochs": best_epochs, "steps": step, "train_seconds": seconds,
-            "experts": k_exp, "expert_nodes": int(m_e), "expert_pairs": share}
-    if init_flat is not None and has_val:  # best epoch 0: the warm start's own weights were kept
+            "experts": k_exp, "expert_pairs": share, "route_best": route_best}
+    if group.warm and has_val:  # best epoch 0: the warm start's own weights were kept
         info["warm_start_val"] = warm_val
     return model, curves, info
 
