@@ -3,6 +3,7 @@
     python bench/suite.py [--only NAME ...] [--extra 400] [--out reports/suite.md] [--keep DIR]
     python bench/suite.py --retime DIR    # rerun only evaluate in kept workspaces
     python bench/suite.py --retrain DIR   # rerun train and evaluate in kept workspaces
+    python bench/suite.py --seed 2        # held-out layouts: same families, another seed
 
 
 For each layout of ``pipeline.layouts.SUITE`` (seeded: rooms, walls, forests,
@@ -24,6 +25,11 @@ the first run.  ``--retrain DIR`` reruns train and then evaluate (each `--single
 in each kept workspace with the current code, on the kept datasets: for a change of the
 training or recall code that leaves the dataset stages' outputs as they were (check that
 `pipeline run all --dry` would rerun nothing else for a reason other than code).
+
+``--seed N`` draws the suite's families and dimensions with generator seed N instead of
+the suite's own (1): layouts that no one has looked at while the defaults were chosen,
+to check that the figures are not the suite's alone.  The shipped layouts are fixed
+files, so they run only with the suite's own seed.
 """
 
 from __future__ import annotations
@@ -47,15 +53,29 @@ from pipeline.layouts import SUITE, write_layout  # noqa: E402
 SHIPPED = ("paper2d", "paper3d", "ambiguous2d")
 
 
+def snapshot(base: Path) -> Path:
+    """The project's code, dvc.yaml and params.yaml as they are when the benchmark starts,
+    copied once: every layout runs this code, even if the working tree changes during the
+    run (a full run takes the better part of an hour)."""
+    code = base / ".code"
+    shutil.rmtree(code, ignore_errors=True)
+    code.mkdir(parents=True)
+    for d in ("pipeline", "stages"):
+        shutil.copytree(ROOT / d, code / d, ignore=shutil.ignore_patterns("__pycache__"))
+    for f in ("dvc.yaml", "params.yaml"):
+        shutil.copy(ROOT / f, code / f)
+    return code
+
+
 def run_case(name: str, env_file: Path, base: Path, extra: int, retime: bool = False,
-             retrain: bool = False) -> dict:
+             retrain: bool = False, code: Path = ROOT) -> dict:
     ws = base / name
     if not (retime or retrain):
         ws.mkdir()
     for d in ("pipeline", "stages"):  # the current code, also when retiming kept data
         shutil.rmtree(ws / d, ignore_errors=True)
-        shutil.copytree(ROOT / d, ws / d, ignore=shutil.ignore_patterns("__pycache__"))
-    shutil.copy(ROOT / "dvc.yaml", ws)
+        shutil.copytree(code / d, ws / d, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(code / "dvc.yaml", ws)
     if retrain:
         proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", "train", "--single",
                                "--force"], cwd=ws, capture_output=True, text=True)
@@ -65,7 +85,7 @@ def run_case(name: str, env_file: Path, base: Path, extra: int, retime: bool = F
         return _finish(name, ws, env_file, ["run", "evaluate", "--single", "--force"])
     (ws / "data" / "envs").mkdir(parents=True)
     shutil.copy(env_file, ws / "data" / "envs" / f"{name}.yaml")
-    text = (ROOT / "params.yaml").read_text()
+    text = (code / "params.yaml").read_text()
     text = re.sub(r"^env:.*$", f"env: data/envs/{name}.yaml", text, count=1, flags=re.MULTILINE)
     text = re.sub(r"^(  extra_queries:) *\d+", rf"\g<1> {extra}", text, count=1, flags=re.MULTILINE)
     (ws / "params.yaml").write_text(text)
@@ -125,6 +145,9 @@ def main() -> None:
     ap.add_argument("--keep", help="keep the workspaces in this folder (new or empty)")
     ap.add_argument("--retime", help="rerun only evaluate in the workspaces kept in this folder")
     ap.add_argument("--retrain", help="rerun train and evaluate in the workspaces kept in this folder")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="generate the suite's layouts with this seed (held-out layouts; the "
+                         "shipped ones then do not run)")
     args = ap.parse_args()
     rows = []
     keep = args.retrain or args.retime or args.keep
@@ -132,11 +155,14 @@ def main() -> None:
           tempfile.TemporaryDirectory(prefix="lmln-suite-")) as tmp:
         base = Path(tmp)
         base.mkdir(parents=True, exist_ok=True)
+        code = snapshot(base)
         cases = []
         for family, dim, seed in SUITE:
+            seed = seed if args.seed is None else args.seed
             name = f"{family}{dim}d-s{seed}"
             cases.append((name, write_layout(family, dim, seed, base / "envs" / f"{name}.yaml")))
-        cases += [(n, ROOT / "data" / "envs" / f"{n}.yaml") for n in SHIPPED]
+        if args.seed is None or args.seed == 1:
+            cases += [(n, ROOT / "data" / "envs" / f"{n}.yaml") for n in SHIPPED]
         for name, env_file in cases:
             if args.only and name not in args.only:
                 continue
@@ -144,7 +170,7 @@ def main() -> None:
             if (args.retime or args.retrain) and not (base / name).is_dir():
                 continue
             rows.append(run_case(name, env_file, base, args.extra, retime=bool(args.retime),
-                                 retrain=bool(args.retrain)))
+                                 retrain=bool(args.retrain), code=code))
             print(f"{name}: done in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     text = table(rows)
     print(text)
