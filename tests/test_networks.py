@@ -222,3 +222,79 @@ def test_parts_stop_together_by_one_patience_rule_over_all_networks(on_mean):
             expected = e + 1
             break
     assert info["epochs_run"] == expected < cfg.max_epochs
+
+
+def _toy_routes(m=7, n=90, r=3, seed=2):
+    """Per-node tables (M, N, 4) -> (M, N, 2) of every route of every pair, as the train stage
+    builds them: route 0 always valid, N1's inputs (start, goal) the same on every route."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, (r, m, n, 4)).astype(np.float32)
+    x[:, 0] = x[0, 0]
+    y = (0.3 * np.sin(2 * x[..., :2] + x[..., 2:]) + rng.normal(0, 0.05, (r, m, n, 2))).astype(np.float32)
+    valid = rng.uniform(size=(r, n)) < 0.6
+    valid[0] = True
+    x[~np.broadcast_to(valid[:, None, :], (r, m, n))] = 0.0  # no such route: zeros, as stored
+    return x, y, valid
+
+
+def test_route_table_errors_are_those_of_a_forward_pass_over_every_route():
+    """The experts' route errors from the valid rows alone (N1 once per pair) are, to the bit,
+    those of a forward pass over every route of every pair; invalid routes are inf."""
+    from pipeline.nets import _RouteTable, network_layout
+
+    xr, yr, valid = _toy_routes()
+    node, expert = network_layout(7, 3, 3)
+    gen = torch.Generator().manual_seed(0)
+    model = BatchedMLP(len(node), 4, 2, 2, 8, generator=gen)
+    xt, yt = torch.as_tensor(xr[:, node]), torch.as_tensor(yr[:, node])
+    expert_t, vt = torch.as_tensor(expert), torch.as_tensor(valid)
+    table = _RouteTable(xt, yt, vt, expert_t)
+    assert table.once.tolist() == [0, 3, 6]  # every expert's N1
+    got = table.errors(model, 3)
+    own = np.flatnonzero(expert >= 0)
+    full = torch.stack([((model.forward(xt[q]) - yt[q]) ** 2).mean(dim=2) for q in range(3)])
+    want = torch.stack([full[:, own][:, expert[own] == j].sum(dim=1) for j in range(3)], dim=0)
+    want = torch.where(vt[None], want, torch.full_like(want, np.inf))
+    assert got.shape == (3, 3, 90) and torch.equal(got, want)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_training_groups_change_the_time_not_the_numbers(monkeypatch, threads):
+    """With routes the experts are independent, so the networks may train in any grouping
+    (each network with its own training's initial weights and mini-batch order): one batched
+    model or two, one thread or two, the weights, curves and info are the same bytes."""
+    from pipeline import nets
+
+    xr, yr, valid = _toy_routes()
+    vx, vy, vv = _toy_routes(n=30, seed=5)
+    pick = np.zeros((3, 90), dtype=np.int64)
+    pick[1] = np.where(valid[1], 1, 0)
+    pick[2] = np.where(valid[2], 2, 0)
+    cfg = TrainConfig(hidden_layers=2, hidden_units=8, batch_size=20, lr=1e-2, max_epochs=12,
+                      seed=6, experts=3, expert_nodes=3, repick_every=5)
+    args = (xr[0], yr[0], vx[0], vy[0], cfg, np.arange(90) % 3)
+    kw = dict(routes=(xr, yr, valid, pick), val_routes=(vx, vy, vv))
+    results = {}
+    for groups in (1, 2, 3):
+        monkeypatch.setattr(nets, "GROUPS", groups)
+        gs = nets._groups(xr[0], yr[0], cfg, np.arange(90) % 3, None, kw["routes"])
+        assert len(gs) == groups
+        for g in gs:  # whole experts: an expert's networks are in one group
+            for e in set(g.expert.tolist()) - {-1}:
+                assert (g.expert == e).sum() == 3
+        results[groups] = train_batched(*args, **kw, threads=threads)
+    (m1, c1, i1) = results[1]
+    for m, c, i in (results[2], results[3]):
+        assert torch.equal(m.flat, m1.flat) and c == c1 and i == {**i1, "train_seconds": i["train_seconds"]}
+    assert sum(i1["expert_pairs"]) == 90 and len(c1["val"][0]) == 3 * 3 + 4
+    # the two trainings on their own: the experts' top nodes (seed), the shared nodes (seed + 2)
+    import dataclasses
+
+    top = (xr[:, :3], yr[:, :3], valid, pick)
+    experts, _, _ = train_batched(xr[0, :3], yr[0, :3], vx[0, :3], vy[0, :3], cfg, np.arange(90) % 3,
+                                  routes=top, val_routes=(vx[:, :3], vy[:, :3], vv))
+    shared, _, _ = train_batched(xr[0, 3:], yr[0, 3:], vx[0, 3:], vy[0, 3:],
+                                 dataclasses.replace(cfg, experts=1, expert_nodes=0,
+                                                     seed=cfg.seed + nets.SHARED_SEED_OFFSET))
+    for p, a, b in zip(m1.params, experts.params, shared.params):
+        assert torch.equal(p[:9], a) and torch.equal(p[9:], b)
