@@ -13,7 +13,6 @@ the *true* endpoints of its interval, not from its parents' recalls.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -315,7 +314,8 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes):
         units.append(np.flatnonzero(expert >= 0))
     elif k_exp > 1:
         units += [np.flatnonzero(expert == j) for j in range(k_exp)]
-    units += [np.array([i]) for i in np.flatnonzero(expert < 0 if k_exp > 1 else expert >= -1)]
+    single = expert < 0 if k_exp > 1 else np.ones(k, dtype=bool)  # (a plain regression: all)
+    units += [np.array([i]) for i in np.flatnonzero(single)]
     bins = [[] for _ in range(GROUPS)]
     for u in sorted(units, key=lambda u: (-len(u), u[0])):  # largest first, into the emptier bin
         min(bins, key=lambda b: sum(map(len, b))).append(u)
@@ -354,7 +354,6 @@ def _per_net(model) -> torch.Tensor:
 def _to_flat(rows: torch.Tensor, sizes) -> torch.Tensor:
     """The inverse of :func:`_per_net`: rows (k, params of one network) as BatchedMLP's flat
     vector (layer by layer, every network's weights of the layer together)."""
-    k = rows.shape[0]
     out, o = [], 0
     for sh in _shapes(sizes):
         n = math.prod(sh[1:])
@@ -401,13 +400,15 @@ def _merge(groups, done, seconds, cfg, m):
     infos = [r[2] for r in done]
     best_epochs = scatter(lambda r: r[2]["best_epochs"])
     with_experts = [i for g, i in zip(groups, infos) if (g.expert >= 0).any()] or infos
-    info = {**with_experts[0], "best_epochs": best_epochs, "best_epoch": max(best_epochs),
-            "train_seconds": seconds, "experts": cfg.experts, "expert_nodes": min(m, cfg.expert_nodes or m)}
+    share = with_experts[0]["expert_pairs"]  # all groups agree where no re-pick happened
     route_best = [i["route_best"] for i in with_experts if i.get("route_best") is not None]
     if route_best:  # every expert's nearest valid route, from the group that holds it
         assign = torch.stack(route_best).min(dim=0).values.argmin(dim=0)
-        info["expert_pairs"] = torch.bincount(assign, minlength=cfg.experts).tolist()
-    info.pop("route_best", None)
+        share = torch.bincount(assign, minlength=cfg.experts).tolist()
+    info = {"epochs_run": infos[0]["epochs_run"], "best_epoch": max(best_epochs),
+            "best_epochs": best_epochs, "steps": infos[0]["steps"], "train_seconds": seconds,
+            "experts": cfg.experts, "expert_nodes": min(m, cfg.expert_nodes or m),
+            "expert_pairs": share}
     if "warm_start_val" in infos[0]:
         info["warm_start_val"] = scatter(lambda r: r[2]["warm_start_val"])
     return model, curves, info
