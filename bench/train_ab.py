@@ -83,7 +83,7 @@ def main() -> None:
             else:
                 row["ratio"] = res["a"]["train_s"] / res["b"]["train_s"]
                 row["same_bytes"] = all(res["a"][k] == res["b"][k] for k in ("weights_md5", "curves_md5"))
-                print(f"| {ws.name} | {res["b"]["nodes"]} | {res['a']['train_s']:.2f} | "
+                print(f"| {ws.name} | {res['b']['nodes']} | {res['a']['train_s']:.2f} | "
                       f"{res['b']['train_s']:.2f} | x{row['ratio']:.2f} | {row['same_bytes']} |", flush=True)
             rows.append(row)
     print(json.dumps(rows))
