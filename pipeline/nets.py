@@ -173,10 +173,12 @@ def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=
     torch.set_flush_denormal(True)  # Adam's tiny second moments: denormals are slow
     try:
         with torch.no_grad():
-            groups = _groups(x_train, y_train, cfg, assign_init, init_flat, routes)
+            judged_alone = x_val is None or x_val.shape[1] == 0 or val_routes is not None
+            groups = _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone)
             t0 = time.perf_counter()
             done = _lockstep([_epochs(x_train, y_train, x_val, y_val, cfg, g, routes=routes,
-                                      val_routes=val_routes) for g in groups], cfg, threads)
+                                      val_routes=val_routes) for g in groups], cfg, threads,
+                             order=[g.nets for g in groups])
             return _merge(groups, done, time.perf_counter() - t0, cfg, x_train.shape[0])
     finally:
         torch.set_num_threads(prev_threads)
@@ -198,7 +200,7 @@ def _advance(gen, stop):
         return True, end.value
 
 
-def _lockstep(gens, cfg, threads):
+def _lockstep(gens, cfg, threads, order=None):
     """Run :func:`_epochs` generators (every part of one training) an epoch at a time, all
     together, and stop them together by one patience rule over all their networks (as
     if they were one batched model): with ``cfg.patience_on_mean``, after ``patience``
@@ -219,7 +221,7 @@ def _lockstep(gens, cfg, threads):
 
         out = step(None)  # set-up: each part's best validation losses before any epoch
         best = [v for _, (v, _) in out]
-        best_mean = float(torch.cat(best).mean()) if best[0] is not None else math.inf
+        best_mean = _mean(best, order) if best[0] is not None else math.inf
         since_best = 0
         stop = False
         while True:
@@ -231,7 +233,7 @@ def _lockstep(gens, cfg, threads):
             if best[0] is None:  # no validation set: nothing to be patient about
                 continue
             if cfg.patience_on_mean:
-                mean_val = float(torch.cat(best).mean())
+                mean_val = _mean(best, order)
                 if mean_val < best_mean * (1 - 1e-3):
                     best_mean, since_best = mean_val, 0
                 else:
@@ -242,6 +244,17 @@ def _lockstep(gens, cfg, threads):
     finally:
         if pool is not None:
             pool.shutdown()
+
+
+def _mean(values, order):
+    """The mean of every part's per-network values, taken in network_layout's order
+    (``order``: each part's networks) so that the sum's rounding is that of one model's."""
+    if order is None or len(values) == 1:
+        return float(torch.cat(values).mean())
+    full = torch.empty(sum(len(v) for v in values))
+    for v, nets in zip(values, order):
+        full[torch.as_tensor(nets)] = v
+    return float(full.mean())
 
 
 SHARED_SEED_OFFSET = 2  # the shared networks' own seed: cfg.seed + 2 (the gate has cfg.seed + 1)
@@ -261,7 +274,7 @@ class _Group:
     assign_init: object   # (N,) first expert of each pair, or None
 
 
-def _groups(x_train, y_train, cfg, assign_init, init_flat, routes):
+def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=True):
     """The networks of one training (network_layout's order) in :data:`GROUPS` groups of whole
     units, balanced by the number of networks.
 
@@ -273,9 +286,11 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes):
     networks' weights and a copy of the generator of every training it holds networks of.
 
     Units that must share one batched model: all experts where winner-takes-all couples
-    them (no routes, or ``cover`` < 1: each pair goes to the one expert that fits it
-    best), else each expert's own networks (its route is chosen on all of them); every
-    shared network (and every network of a plain regression) is a unit of its own."""
+    them (no routes, or ``cover`` other than 1: each pair's weights depend on which expert
+    fits it best), or where validation does (routes without ``val_routes``: each expert
+    is judged on the validation pairs it wins, ``judged_alone`` False); else each
+    expert's own networks (its route is chosen on all of them); every shared network
+    (and every network of a plain regression) is a unit of its own."""
     m, n, n_in = x_train.shape
     n_out = y_train.shape[2]
     k_exp = cfg.experts
@@ -308,7 +323,7 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes):
             errs = _pair_errors(_subset(full, np.flatnonzero(own)), xt[own], yt[own],
                                 torch.as_tensor(expert[own]), k_exp)
             assign_init = errs.argmin(dim=0)
-    coupled = k_exp > 1 and (routes is None or cfg.cover < 1.0)
+    coupled = k_exp > 1 and (routes is None or cfg.cover != 1.0 or not judged_alone)
     units = []
     if coupled:
         units.append(np.flatnonzero(expert >= 0))

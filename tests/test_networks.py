@@ -298,3 +298,34 @@ def test_training_groups_change_the_time_not_the_numbers(monkeypatch, threads):
                                                      seed=cfg.seed + nets.SHARED_SEED_OFFSET))
     for p, a, b in zip(m1.params, experts.params, shared.params):
         assert torch.equal(p[:9], a) and torch.equal(p[9:], b)
+
+
+def test_groups_keep_coupled_experts_together_and_stop_as_one_model(monkeypatch):
+    """Where validation judges each expert on the pairs it wins among all experts (routes
+    without validation routes), or ``cover`` weighs pairs by the winner, the experts stay
+    in one group; a patience rule on the mean stops every grouping at the same epoch."""
+    import dataclasses
+
+    from pipeline import nets
+
+    xr, yr, valid = _toy_routes()
+    vx, vy, vv = _toy_routes(n=30, seed=5)
+    pick = np.zeros((3, 90), dtype=np.int64)
+    cfg = TrainConfig(hidden_layers=2, hidden_units=8, batch_size=20, lr=3e-2, max_epochs=60,
+                      seed=6, experts=3, expert_nodes=3, repick_every=5, patience=3,
+                      patience_on_mean=True)
+    routes = (xr, yr, valid, pick)
+    for judged_alone, c, together in ((False, cfg, True), (True, dataclasses.replace(cfg, cover=0.5), True),
+                                      (True, cfg, False)):
+        gs = nets._groups(xr[0], yr[0], c, np.arange(90) % 3, None, routes, judged_alone)
+        holders = [g for g in gs if (g.expert >= 0).any()]
+        assert (len(holders) == 1) == together
+    for kw in (dict(routes=routes), dict(routes=routes, val_routes=(vx, vy, vv))):
+        out = {}
+        for groups in (1, 2):
+            monkeypatch.setattr(nets, "GROUPS", groups)
+            out[groups] = train_batched(xr[0], yr[0], vx[0], vy[0], cfg, np.arange(90) % 3,
+                                        **kw, threads=2)
+        (m1, c1, i1), (m2, c2, i2) = out[1], out[2]
+        assert torch.equal(m1.flat, m2.flat) and c1 == c2
+        assert i1["epochs_run"] == i2["epochs_run"] < cfg.max_epochs  # patience stopped both
