@@ -219,13 +219,21 @@ def _lockstep(gens, cfg, threads, order=None):
             futures = [pool.submit(_advance, g, stop) for g in gens[1:]]
             return [_advance(gens[0], stop)] + [f.result() for f in futures]
 
-        out = step(None)  # set-up: each part's best validation losses before any epoch
+        def settled(out):
+            """Answer the groups' exchanges (winner-takes-all) until each reports an epoch."""
+            while any(not fin and isinstance(v, _Exchange) for fin, v in out):
+                if not all(not fin and isinstance(v, _Exchange) for fin, v in out):
+                    raise RuntimeError("training groups out of step")  # a bug, not an input
+                out = step(torch.stack([v.errors for _, v in out]).min(dim=0).values)
+            return out
+
+        out = settled(step(None))  # set-up: each part's best validation losses before any epoch
         best = [v for _, (v, _) in out]
         best_mean = _mean(best, order) if best[0] is not None else math.inf
         since_best = 0
         stop = False
         while True:
-            out = step(stop)
+            out = settled(step(stop))
             if all(fin for fin, _ in out):
                 return [r for _, r in out]
             best = [r[0] for _, r in out]
@@ -271,6 +279,7 @@ class _Group:
     gens: list            # each training's generator, as it stands after the initial weights
     init: torch.Tensor    # the group's flat parameters: initial weights, or the warm start's
     warm: bool
+    exchange: bool        # winner-takes-all across groups: each epoch's winners are exchanged
     assign_init: object   # (N,) first expert of each pair, or None
 
 
@@ -285,12 +294,15 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=
     and then one permutation per epoch from its own generator; a group takes its
     networks' weights and a copy of the generator of every training it holds networks of.
 
-    Units that must share one batched model: all experts where winner-takes-all couples
-    them (no routes, or ``cover`` other than 1: each pair's weights depend on which expert
-    fits it best), or where validation does (routes without ``val_routes``: each expert
-    is judged on the validation pairs it wins, ``judged_alone`` False); else each
-    expert's own networks (its route is chosen on all of them); every shared network
-    (and every network of a plain regression) is a unit of its own."""
+    Units that must share one batched model: all experts where routes come with a coupling
+    (``cover`` other than 1: each pair's weights depend on which expert fits it best; or
+    no ``val_routes``, ``judged_alone`` False: each expert is judged on the validation
+    pairs it wins); else each expert's own networks (its route is chosen on all of
+    them); every shared network (and every network of a plain regression) is a unit of
+    its own.  Winner-takes-all without routes couples the experts only through each
+    pair's best expert, once per epoch and once per validation: there the groups
+    exchange their experts' errors in lockstep (:class:`_Exchange`), so the experts can
+    be split as well."""
     m, n, n_in = x_train.shape
     n_out = y_train.shape[2]
     k_exp = cfg.experts
@@ -323,7 +335,7 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=
             errs = _pair_errors(_subset(full, np.flatnonzero(own)), xt[own], yt[own],
                                 torch.as_tensor(expert[own]), k_exp)
             assign_init = errs.argmin(dim=0)
-    coupled = k_exp > 1 and (routes is None or cfg.cover != 1.0 or not judged_alone)
+    coupled = k_exp > 1 and routes is not None and (cfg.cover != 1.0 or not judged_alone)
     units = []
     if coupled:
         units.append(np.flatnonzero(expert >= 0))
@@ -349,7 +361,11 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=
         out.append(_Group(nets=nets, node=node[nets], expert=expert[nets],
                           stream=np.array([local[t] for t in stream[nets]], dtype=np.int64),
                           gens=copies, init=_to_flat(init[torch.as_tensor(nets)], sizes),
-                          warm=warm, assign_init=assign_init))
+                          warm=warm, assign_init=assign_init, exchange=False))
+    holders = sum(1 for g in out if (g.expert >= 0).any())
+    if k_exp > 1 and routes is None and holders > 1:  # winner-takes-all over split experts
+        for g in out:
+            g.exchange = True
     return out
 
 
@@ -457,9 +473,27 @@ def assign_pairs(model, x, y, cfg) -> np.ndarray:
 
 def _pair_errors(model, x, y, expert, k_exp):
     """Teacher-forced squared error per (expert, pair): (K, N), summed over the expert's own
-    networks."""
-    err = ((model.forward(x) - y) ** 2).mean(dim=2)  # (nets, N)
-    return torch.stack([err[expert == j].sum(dim=0) for j in range(k_exp)])
+    networks (inf for an expert with no network in ``model``: another group's)."""
+    own = torch.nonzero(expert >= 0).flatten()
+    if not len(own):
+        return torch.full((k_exp, x.shape[1]), math.inf)
+    err = ((_forward_nets(model, x[own], own) - y[own]) ** 2).mean(dim=2)  # (own nets, N)
+    return _expert_sums(err, expert[own], k_exp)
+
+
+def _expert_sums(err, expert, k_exp):
+    """(K, N): each expert's rows of ``err`` (nets, N) summed, inf for an expert without any."""
+    none = torch.full(err.shape[1:], math.inf)
+    return torch.stack([err[expert == j].sum(dim=0) if bool((expert == j).any()) else none
+                        for j in range(k_exp)])
+
+
+@dataclass
+class _Exchange:
+    """What an :func:`_epochs` generator yields where winner-takes-all needs every group's
+    experts: its (K, N) errors, inf for the experts of other groups; it is sent back the
+    elementwise minimum over all groups (each expert's row from the group that holds it)."""
+    errors: torch.Tensor
 
 
 def _weights(assign, expert, k_exp, relax):
@@ -487,7 +521,17 @@ def _val_loss(model, xv, yv, expert_t, expert, k_exp):
     sq = ((model.forward(xv) - yv) ** 2).mean(dim=2)  # (K*M, Nv)
     if k_exp == 1:
         return sq.mean(dim=1)
-    won = torch.stack([sq[expert_t == j].sum(dim=0) for j in range(k_exp)]).argmin(dim=0)
+    return _val_won(sq, _val_sums(sq, expert_t, k_exp).argmin(dim=0), expert_t, expert, k_exp)
+
+
+def _val_sums(sq, expert_t, k_exp):
+    """(K, Nv): each expert's validation errors summed over its networks (inf: absent)."""
+    own = expert_t >= 0
+    return _expert_sums(sq[own], expert_t[own], k_exp)
+
+
+def _val_won(sq, won, expert_t, expert, k_exp):
+    """Per network, the validation MSE given each validation pair's winning expert."""
     wv = _weights(won, expert, k_exp, 0.0)
     n_won = wv.sum(dim=1)
     # an expert that wins no validation pair is judged on all of them
@@ -546,9 +590,7 @@ class _RouteTable:
         """(K, R, N) teacher-forced error of each expert on each route of each pair, summed over
         the expert's own networks (inf where the pair has no such route)."""
         err = (self.squared(model) if sq is None else sq).mean(dim=3)
-        none = torch.full(err.shape[1:], math.inf)  # an expert of another group: never nearest
-        err = torch.stack([err[self.ex == j].sum(dim=0) if bool((self.ex == j).any()) else none
-                           for j in range(k_exp)])  # (K, R, N)
+        err = _expert_sums(err, self.ex, k_exp)  # (K, R, N); another group's expert: never nearest
         return torch.where(self.valid[None], err, torch.full_like(err, math.inf))
 
 
@@ -646,10 +688,14 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, group, routes=None, val_routes=
             vtable = _RouteTable(xvr, yvr, torch.as_tensor(val_routes[2]), expert_t)
     route_best = None
 
-    def validation():
+    def validation():  # a generator: winner-takes-all across groups exchanges the winners
         if multi and val_routes is not None:
             return _val_loss_routes(model, vtable, expert_t, k_exp, xv, yv)
-        return _val_loss(model, xv, yv, expert_t, expert, k_exp)
+        if not group.exchange:
+            return _val_loss(model, xv, yv, expert_t, expert, k_exp)
+        sq = ((model.forward(xv) - yv) ** 2).mean(dim=2)
+        sums = yield _Exchange(_val_sums(sq, expert_t, k_exp))
+        return _val_won(sq, sums.argmin(dim=0), expert_t, expert, k_exp)
 
     single = len(group.gens) == 1
     stream = torch.as_tensor(group.stream)
@@ -664,7 +710,7 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, group, routes=None, val_routes=
     best_params = [p.clone() for p in model.params]
     best_epoch = torch.zeros(k, dtype=torch.int64)
     if group.warm and has_val:  # the warm start itself is the first candidate (epoch 0),
-        best_val = validation()  # judged as every later epoch is
+        best_val = yield from validation()  # judged as every later epoch is
         warm_val = best_val.tolist()
     step = 0
     stop = yield (best_val if has_val else None), False
@@ -696,13 +742,16 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, group, routes=None, val_routes=
                 xt, yt = _gather_routes(xr, pick, expert, xt0), _gather_routes(yr, pick, expert, yt0)
                 assign = best.argmin(dim=0)  # the expert nearest any valid route of the pair
                 w = _cover_weights(assign, expert, cfg.cover)
-        elif has_experts:  # winner takes all, decided on the expert's whole part of the path
-            assign = _pair_errors(model, xt, yt, expert_t, k_exp).argmin(dim=0)
+        elif has_experts or group.exchange:  # winner takes all, on the expert's whole part
+            errs = _pair_errors(model, xt, yt, expert_t, k_exp)
+            if group.exchange:  # every group's experts
+                errs = yield _Exchange(errs)
+            assign = errs.argmin(dim=0)
             w = _weights(assign, expert, k_exp, cfg.relax)
         curves["epoch"].append(epoch + 1)
         curves["train"].append((train_sum / w.sum(dim=1)).tolist())
         if has_val:
-            val = validation()
+            val = yield from validation()
             curves["val"].append(val.tolist())
             better = val < best_val
             if bool(better.any()):

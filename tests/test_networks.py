@@ -303,7 +303,9 @@ def test_training_groups_change_the_time_not_the_numbers(monkeypatch, threads):
 def test_groups_keep_coupled_experts_together_and_stop_as_one_model(monkeypatch):
     """Where validation judges each expert on the pairs it wins among all experts (routes
     without validation routes), or ``cover`` weighs pairs by the winner, the experts stay
-    in one group; a patience rule on the mean stops every grouping at the same epoch."""
+    in one group; winner-takes-all without routes splits them and exchanges each epoch's
+    winners; a patience rule on the mean stops every grouping at the same epoch, with the
+    same bytes."""
     import dataclasses
 
     from pipeline import nets
@@ -320,7 +322,9 @@ def test_groups_keep_coupled_experts_together_and_stop_as_one_model(monkeypatch)
         gs = nets._groups(xr[0], yr[0], c, np.arange(90) % 3, None, routes, judged_alone)
         holders = [g for g in gs if (g.expert >= 0).any()]
         assert (len(holders) == 1) == together
-    for kw in (dict(routes=routes), dict(routes=routes, val_routes=(vx, vy, vv))):
+    gs = nets._groups(xr[0], yr[0], cfg, np.arange(90) % 3, None, None, False)
+    assert all(g.exchange for g in gs) and sum((g.expert >= 0).any() for g in gs) == 2
+    for kw in (dict(routes=routes), dict(routes=routes, val_routes=(vx, vy, vv)), dict()):
         out = {}
         for groups in (1, 2):
             monkeypatch.setattr(nets, "GROUPS", groups)
