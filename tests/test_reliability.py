@@ -315,7 +315,10 @@ def _forkserver_children(root_pid: int) -> list[int]:
                 cmd = (d / "cmdline").read_bytes()
             except OSError:
                 continue
-            procs[int(d.name)] = (int(stat.rsplit(")", 1)[1].split()[1]), cmd)
+            state, ppid = stat.rsplit(")", 1)[1].split()[:2]
+            if state == "Z":  # exited, not yet reaped: a kill would do nothing
+                continue
+            procs[int(d.name)] = (int(ppid), cmd)
     tree, frontier = set(), [root_pid]
     while frontier:
         p = frontier.pop()
@@ -341,8 +344,8 @@ def _killer(root_pid, stop, limit):
     return killed
 
 
-def _sample_200(ws):
-    ws.write_params("data/envs/tiny2d.yaml", sample={"n_pairs": 200}, plan={"restarts": 4})
+def _sample_200(ws, **plan):
+    ws.write_params("data/envs/tiny2d.yaml", sample={"n_pairs": 200}, plan={"restarts": 4, **plan})
     ws.cli("run", "sample", check=True)
 
 
@@ -361,14 +364,17 @@ def _plan_while_killing(ws, limit: int):
 
 
 def test_a_killed_worker_is_retried_and_nothing_is_lost(ws):
-    _sample_200(ws)
+    # chunks of 400 solves (about 0.2 s of work): the kill, 0-30 ms after the fork, lands
+    # while the worker plans, not after it has sent its result (chunks of 32 solves took
+    # less time than a worker's exit)
+    _sample_200(ws, chunk_size=50, restarts=8)
     rc, err, killed = _plan_while_killing(ws, 1)
     assert killed, "no worker was seen to kill"
     assert rc == 0, err
     assert "died (killed by signal 9)" in err and "retrying the chunk" in err
     table, _ = art.read_table(ws.file(paths.PATHS_RAW), "raw_paths")
     assert sorted(set(table.column("pair_id").to_pylist())) == list(range(200))
-    assert table.num_rows == 200 * 4
+    assert table.num_rows == 200 * 8
 
 
 def test_workers_that_keep_dying_fail_the_stage_naming_the_pairs(ws):
