@@ -55,9 +55,7 @@ class BatchedMLP:
                  generator: torch.Generator | None = None):
         self.sizes = [n_in] + [hidden_units] * hidden_layers + [n_out]
         self.k = k
-        self.shapes = []
-        for a, b in zip(self.sizes, self.sizes[1:]):
-            self.shapes += [(k, a, b), (k, 1, b)]
+        self.shapes = _shapes(self.sizes, k)
         n = sum(math.prod(s) for s in self.shapes)
         self.flat = torch.empty(n)
         self.grad = torch.zeros(n)
@@ -657,9 +655,7 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, group, routes=None, val_routes=
     expert_t = torch.as_tensor(expert)
     own = expert >= 0
     has_experts = k_exp > 1 and bool(own.any())
-    model = BatchedMLP(k, n_in, n_out, cfg.hidden_layers, cfg.hidden_units,
-                       generator=torch.Generator())  # every weight is overwritten
-    model.flat.copy_(group.init)
+    model = _from_flat(group.init, [n_in] + [cfg.hidden_units] * cfg.hidden_layers + [n_out], k)
     assign_init = group.assign_init
     xt = torch.as_tensor(x_train[node], dtype=torch.float32)
     yt = torch.as_tensor(y_train[node], dtype=torch.float32)
