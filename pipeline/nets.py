@@ -57,8 +57,11 @@ class BatchedMLP:
         self.k = k
         self.shapes = _shapes(self.sizes, k)
         n = sum(math.prod(s) for s in self.shapes)
-        self.flat = torch.empty(n)
-        self.grad = torch.zeros(n)
+        # the parameters and their gradients, each the head of a buffer padded to a whole
+        # number of the fused Adam kernel's vectors (zeros after: :class:`Adam`)
+        pad = -n % ADAM_ALIGN
+        self.flat_buf, self.grad_buf = torch.zeros(n + pad), torch.zeros(n + pad)
+        self.flat, self.grad = self.flat_buf[:n], self.grad_buf[:n]
         self.params = self._views(self.flat)
         self.grads = self._views(self.grad)
         for i, (a, _b) in enumerate(zip(self.sizes, self.sizes[1:])):
@@ -117,30 +120,47 @@ class BatchedMLP:
         return out
 
 
-class Adam:
-    """Adam (Kingma & Ba) on one flat parameter tensor; the update of torch.optim.Adam, except
-    that the second moment is kept >= 1e-30.
+ADAM_ALIGN = 64  # floats: a multiple of every CPU vector width torch uses (AVX-512: 16)
 
-    The floor keeps the moments of rarely-updated weights (dead ReLU units) from decaying
-    into subnormal floats, which the CPU handles a hundred times slower: measured here,
-    it halves the optimiser's time (6.9 -> 3.3 s of a 32 s training).  Its effect on the
-    step is below float precision: sqrt(1e-30) = 1e-15, against eps = 1e-8.
+
+class Adam:
+    """Adam (Kingma & Ba) on one flat parameter buffer: torch.optim.Adam's fused kernel
+    (``fused=True``), called directly.
+
+    The kernel updates every parameter of every network in one pass; through
+    ``torch.optim.Adam`` its Python bookkeeping costs as much as the kernel saves at this
+    size (measured: 69 us a step direct, 169 us through the optimiser, 166 us for the
+    element-wise ops this class used to run).  A test checks that the bytes are those of
+    ``torch.optim.Adam(fused=True)``.
+
+    The kernel computes whole vectors, and a buffer's last elements that fill no whole
+    vector by scalar code, whose rounding differs.  So the buffers (BatchedMLP's
+    ``flat_buf`` and ``grad_buf``) are padded with zeros to a multiple of
+    :data:`ADAM_ALIGN` floats: every parameter then takes the vector path wherever it
+    sits, and a network's numbers stay independent of which others share its buffer
+    (the training groups).  The padding stays zero (zero gradient, zero step).  Training
+    runs with the CPU flushing subnormal floats (:func:`train_batched`), so the second
+    moments of rarely-updated weights (dead ReLU units) never decay into the subnormal
+    range, which the CPU handles a hundred times slower.
     """
 
     def __init__(self, flat, grad, lr, betas=(0.9, 0.999), eps=1e-8):
+        if flat.shape != grad.shape or flat.shape[0] % ADAM_ALIGN:
+            raise ValueError(f"Adam: buffers of {flat.shape[0]} floats; pad them to a "
+                             f"multiple of {ADAM_ALIGN}")  # a bug, not an input
         self.flat, self.grad = flat, grad
         self.lr, self.b1, self.b2, self.eps = lr, betas[0], betas[1], eps
         self.m = torch.zeros_like(flat)
         self.v = torch.zeros_like(flat)
         self.t = 0
+        self._steps = torch.zeros(())  # the kernel's step count (a float tensor, as torch keeps it)
 
     def step(self, lr: float | None = None) -> None:
         self.t += 1
-        lr = self.lr if lr is None else lr
-        self.m.mul_(self.b1).add_(self.grad, alpha=1 - self.b1)
-        self.v.mul_(self.b2).addcmul_(self.grad, self.grad, value=1 - self.b2).clamp_min_(1e-30)
-        denom = (self.v / (1 - self.b2 ** self.t)).sqrt_().add_(self.eps)
-        self.flat.addcdiv_(self.m, denom, value=-lr / (1 - self.b1 ** self.t))
+        self._steps += 1
+        torch._fused_adam_([self.flat], [self.grad], [self.m], [self.v], [], [self._steps],
+                           lr=self.lr if lr is None else lr, beta1=self.b1, beta2=self.b2,
+                           weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
 
 
 def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=None, init_flat=None,
@@ -696,7 +716,7 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, group, routes=None, val_routes=
     single = len(group.gens) == 1
     stream = torch.as_tensor(group.stream)
     nets_col = torch.arange(k)[:, None]
-    opt = Adam(model.flat, model.grad, cfg.lr)
+    opt = Adam(model.flat_buf, model.grad_buf, cfg.lr)
     steps_per_epoch = max(1, math.ceil(n / cfg.batch_size))
     total_steps = steps_per_epoch * cfg.max_epochs
     curves = {"epoch": [], "train": [], "val": []}

@@ -37,25 +37,97 @@ def _toy(k=3, n=120, seed=0):
     return x, y.astype(np.float32)
 
 
-def test_adam_matches_torch_and_keeps_its_moments_out_of_subnormals():
+def _adam_run(step, grad, n, offset=0, steps=200):
+    """A fixed gradient sequence into grad[offset:offset + n], and the cosine decay's changing
+    rate, ``step(lr)`` after each."""
+    gen = torch.Generator().manual_seed(2)
+    for i in range(steps):
+        grad[offset:offset + n] = torch.randn(n, generator=gen)
+        step(1e-3 * (1 - i / steps))
+
+
+def test_adam_is_torchs_fused_adam_and_close_to_the_plain_one():
+    from pipeline.nets import ADAM_ALIGN
+
     gen = torch.Generator().manual_seed(3)
-    flat = torch.randn(500, generator=gen)
-    ref = torch.nn.Parameter(flat.clone())
-    grad = torch.zeros(500)
-    ours, theirs = Adam(flat, grad, 1e-3), torch.optim.Adam([ref], lr=1e-3)
-    scale = torch.ones(500)
-    scale[250:] = 1e-21  # gradients whose squares are subnormal floats (~1e-42)
-    for _ in range(200):
-        g = torch.randn(500, generator=gen) * scale
+    start = torch.randn(512, generator=gen)
+    flat, grad = start.clone(), torch.zeros(512)
+    fused, plain = torch.nn.Parameter(start.clone()), torch.nn.Parameter(start.clone())
+    t_fused = torch.optim.Adam([fused], lr=1e-3, fused=True)
+    t_plain = torch.optim.Adam([plain], lr=1e-3)
+    ours = Adam(flat, grad, 1e-3)
+    for i in range(200):
+        lr = 1e-3 * (1 - i / 200)
+        g = torch.randn(512, generator=gen)
         grad.copy_(g)
-        ref.grad = g.clone()
-        ours.step()
-        theirs.step()
-    assert torch.allclose(flat, ref.detach(), atol=1e-6, rtol=1e-5)
-    v_torch = theirs.state[ref]["exp_avg_sq"][250:]
-    assert float(v_torch.max()) < 1.18e-38 and float(v_torch.max()) > 0  # subnormal there
-    assert float(ours.v.min()) >= 1e-30  # floored here
-    assert torch.allclose(ours.v[:250], theirs.state[ref]["exp_avg_sq"][:250], rtol=1e-5)
+        fused.grad, plain.grad = g.clone(), g.clone()
+        for opt in (t_fused, t_plain):
+            opt.param_groups[0]["lr"] = lr
+            opt.step()
+        ours.step(lr)
+    assert torch.equal(flat, fused.detach())  # the same kernel, the same bytes
+    assert torch.equal(ours.v, t_fused.state[fused]["exp_avg_sq"])
+    assert not torch.equal(flat, plain.detach())  # (the comparison can fail)
+    assert torch.allclose(flat, plain.detach(), atol=1e-6, rtol=1e-5)
+    with pytest.raises(ValueError, match="multiple of"):
+        Adam(torch.zeros(ADAM_ALIGN + 3), torch.zeros(ADAM_ALIGN + 3), 1e-3)
+
+
+def test_padded_adam_gives_a_parameter_the_same_bytes_wherever_it_sits():
+    """The training groups put a network's parameters at other places of other buffers; the
+    padding keeps every parameter on the kernel's vector path, so its bytes stay its own."""
+    from pipeline.nets import ADAM_ALIGN
+
+    n = 127  # parameters of interest, at offset 0 of one buffer and 37 of another
+    start = torch.randn(n, generator=torch.Generator().manual_seed(0))
+    out = []
+    for offset, size in ((0, ADAM_ALIGN * 2), (37, ADAM_ALIGN * 3)):
+        flat, grad = torch.zeros(size), torch.zeros(size)
+        flat[offset:offset + n] = start
+        _adam_run(Adam(flat, grad, 1e-3).step, grad, n, offset=offset)
+        out.append(flat[offset:offset + n].clone())
+        assert not flat[:offset].any() and not flat[offset + n:].any()  # the padding stays zero
+    assert torch.equal(out[0], out[1])
+    # unpadded, the same parameters are the buffer's last 7, which take the scalar path
+    raw, grad = start.clone(), torch.zeros(n)
+    m, v, steps = torch.zeros(n), torch.zeros(n), torch.zeros(())
+
+    def step(lr):
+        steps.add_(1)
+        torch._fused_adam_([raw], [grad], [m], [v], [], [steps], lr=lr, beta1=0.9, beta2=0.999,
+                           weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False)
+
+    _adam_run(step, grad, n)
+    assert torch.equal(raw[:120], out[0][:120])  # whole vectors: the same bytes
+    assert torch.allclose(raw[120:], out[0][120:], atol=1e-6)
+    assert not torch.equal(raw[120:], out[0][120:])  # the tail's rounding differs: why the padding
+
+
+def test_training_keeps_adams_moments_out_of_subnormals():
+    """Subnormal floats cost the CPU a hundred times more; training flushes them to zero."""
+    x, y = _toy(k=1, n=60)
+    cfg = TrainConfig(hidden_layers=2, hidden_units=8, batch_size=20, lr=3e-3, max_epochs=2, seed=1)
+    seen = []
+    real_step = Adam.step
+
+    def step(self, lr=None):
+        self.grad[: len(self.grad) // 2] = 1e-19  # (1 - beta2) g^2 = 1e-41: subnormal, unflushed
+        real_step(self, lr)
+        seen.append(self.v.clone())
+
+    def subnormal(v):
+        return int(((v != 0) & (v.abs() < 1.1754944e-38)).sum())  # below float32's smallest normal
+
+    Adam.step = step
+    try:
+        train_batched(x[:, :40], y[:, :40], x[:, 40:], y[:, 40:], cfg)
+        assert len(seen) == 4 and subnormal(torch.cat(seen)) == 0
+        seen.clear()
+        outside = Adam(torch.zeros(64), torch.zeros(64), 1e-3)  # the same step, no flushing
+        outside.step()
+        assert subnormal(seen[0]) == 32  # (the check can fail)
+    finally:
+        Adam.step = real_step
 
 
 def test_training_is_deterministic_and_learns():
