@@ -42,14 +42,14 @@ train:
   hidden_layers: 4     # the paper's Table 2: 4 hidden layers of 30 ReLU units
   hidden_units: 30
   batch_size: 50
-  lr: 0.002
-  max_epochs: 300
+  lr: 0.006            # with 150 epochs as good as 0.002 with 300 (bench/suite.py), in half the time
+  max_epochs: 150
   patience: 0
   lr_decay: true       # cosine decay to max_epochs
   experts: 8           # K hierarchies, each on its own one of every pair's valid routes; recall tries them
   expert_levels: 2     # ... each with its own top 2 levels (where routes part); deeper ones shared
   reuse: none          # warm: start from the previous model (and gate) when it has the same shape
-  warm_epochs: 60      # ... and train this many epochs, the learning rate decaying from warm_lr
+  warm_epochs: 30      # ... and train this many epochs (a fifth of max_epochs), the rate decaying from warm_lr
   warm_patience: 10    # ... or stop sooner, after this many epochs without validation gain
   warm_lr: 0.001
 

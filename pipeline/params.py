@@ -110,7 +110,7 @@ class TrainParams:
     reuse: str = spec("none", kind=str, choices=("none", "warm"),
                       doc="warm: start from the previous model's weights (and gate) when it has "
                           "the same shape, and train a short schedule from there")
-    warm_epochs: int = spec(60, kind=int, lo=1,
+    warm_epochs: int = spec(30, kind=int, lo=1,
                             doc="with reuse warm: the epochs of that schedule (the learning rate "
                                 "decays from warm_lr to 0 over them, with lr_decay)")
     warm_patience: int = spec(10, kind=int, lo=1, doc="with reuse warm: epochs without gain before stopping")

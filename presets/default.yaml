@@ -42,8 +42,8 @@ train:
   hidden_layers: 4     # the paper's Table 2: 4 hidden layers of 30 ReLU units
   hidden_units: 30
   batch_size: 50
-  lr: 0.002
-  max_epochs: 300
+  lr: 0.006            # with 150 epochs as good as 0.002 with 300 (bench/suite.py), in half the time
+  max_epochs: 150
   patience: 0
   lr_decay: true       # cosine decay to max_epochs
   experts: 8           # K hierarchies, each on its own one of every pair's valid routes; recall tries them
