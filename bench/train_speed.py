@@ -1,6 +1,6 @@
 """Training time and test midpoint error: our batched trainer against plain torch.
 
-    python bench/train_speed.py [--depth 2] [--epochs 300]
+    python bench/train_speed.py [--depth 2] [--epochs 300] [--threads N]
 
 Needs the smoothed dataset of the active environment (`make run` first).  Both
 trainers get the same pairs, split, normalisation and architecture (the
@@ -63,6 +63,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--depth", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=300)
+    ap.add_argument("--threads", type=int, default=0,
+                    help="training threads (default: resources.n_jobs, as the train stage)")
     args = ap.parse_args()
     params = load_params()
     env = load_env(params.env)
@@ -86,7 +88,8 @@ def main() -> None:
     cfg = TrainConfig(hidden_layers=tp.hidden_layers, hidden_units=tp.hidden_units,
                       batch_size=tp.batch_size, lr=tp.lr, max_epochs=tp.max_epochs,
                       patience=tp.patience, lr_decay=tp.lr_decay, seed=1)
-    model, _, info = train_batched(xn[:, tr], yn[:, tr], xn[:, va], yn[:, va], cfg)
+    threads = args.threads or params.resources.workers  # as the train stage runs it
+    model, _, info = train_batched(xn[:, tr], yn[:, tr], xn[:, va], yn[:, va], cfg, threads=threads)
     pred_ours = forward_numpy(model.numpy_layers(), xn[:, te].astype(np.float32))
 
     def err(pred):
@@ -97,7 +100,7 @@ def main() -> None:
     mo, ao = err(pred_ours)
     print(f"plain torch, {args.epochs} epochs: {t_plain:6.2f} s   test midpoint error median "
           f"{mp:.4f} mean {ap_:.4f}")
-    print(f"ours ({info['epochs_run']} epochs, best val {info['best_epochs']}): "
+    print(f"ours ({info['epochs_run']} epochs, {threads} thread(s), best val {info['best_epochs']}): "
           f"{info['train_seconds']:6.2f} s   test midpoint error median {mo:.4f} mean {ao:.4f}")
     print(f"speed-up x{t_plain / info['train_seconds']:.1f}; error ratio ours/plain "
           f"(median) {mo / mp:.3f}; paper: 2.4 s")

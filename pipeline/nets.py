@@ -172,9 +172,9 @@ def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=
     lowest validation loss (the last epoch if there is no validation set), so
     the epoch count is chosen by validation loss, per network.
 
-    The networks are trained in two groups (:func:`_groups`), each one batched model, which
-    with ``threads`` >= 2 run side by side in two threads (torch releases the GIL in its
-    kernels).  A group holds whole units of the training: every expert's own networks (with
+    The networks are trained in two groups (:func:`_groups`; one if they are few), each one
+    batched model, which with ``threads`` >= 2 run side by side in two threads (torch
+    releases the GIL in its kernels).  A group holds whole units of the training: every expert's own networks (with
     routes the experts are independent), or all experts together (winner-takes-all couples
     them), and single shared networks, balanced by count.  Where the experts cover only the
     top nodes, the shared deeper networks are a training of their own (seed + 2: they learn
@@ -285,6 +285,10 @@ def _mean(values, order):
 
 SHARED_SEED_OFFSET = 2  # the shared networks' own seed: cfg.seed + 2 (the gate has cfg.seed + 1)
 GROUPS = 2  # the networks train in this many batched models, one per thread where there are two
+SPLIT_MIN_NETWORKS = 20  # ... where there are this many networks; fewer train as one model
+# (measured, 20 epochs of 4 x 30 networks on 900 pairs, 2 threads, best of 2: 3 networks
+# 0.22 s in one model against 0.51 s in two, 15: 0.48 / 0.55, 28: 0.76 / 0.62; small
+# models are all Python overhead, and two threads then only contend for the GIL)
 
 
 @dataclass
@@ -303,7 +307,9 @@ class _Group:
 
 def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=True):
     """The networks of one training (network_layout's order) in :data:`GROUPS` groups of whole
-    units, balanced by the number of networks.
+    units, balanced by the number of networks (one group where there are fewer than
+    :data:`SPLIT_MIN_NETWORKS`: the grouping depends on the training's shape, never on
+    the threads).
 
     The random draws are those of the trainings themselves: where the experts cover only
     the top nodes, the experts' networks are one training (seed ``cfg.seed``) and the
@@ -361,7 +367,7 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=
         units += [np.flatnonzero(expert == j) for j in range(k_exp)]
     single = expert < 0 if k_exp > 1 else np.ones(k, dtype=bool)  # (a plain regression: all)
     units += [np.array([i]) for i in np.flatnonzero(single)]
-    bins = [[] for _ in range(GROUPS)]
+    bins = [[] for _ in range(GROUPS if k >= SPLIT_MIN_NETWORKS else 1)]
     for u in sorted(units, key=lambda u: (-len(u), u[0])):  # largest first, into the emptier bin
         min(bins, key=lambda b: sum(map(len, b))).append(u)
     out = []

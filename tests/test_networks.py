@@ -337,6 +337,8 @@ def test_training_groups_change_the_time_not_the_numbers(monkeypatch, threads):
     model or two, one thread or two, the weights, curves and info are the same bytes."""
     from pipeline import nets
 
+    monkeypatch.setattr(nets, "SPLIT_MIN_NETWORKS", 0)  # toy sizes: split them all the same
+
     xr, yr, valid = _toy_routes()
     vx, vy, vv = _toy_routes(n=30, seed=5)
     pick = np.zeros((3, 90), dtype=np.int64)
@@ -372,6 +374,20 @@ def test_training_groups_change_the_time_not_the_numbers(monkeypatch, threads):
         assert torch.equal(p[:9], a) and torch.equal(p[9:], b)
 
 
+def test_few_networks_train_as_one_model():
+    """Small trainings are all per-step overhead, and two threads only contend for the GIL:
+    below SPLIT_MIN_NETWORKS networks the training is one batched model (the grouping
+    never changes the bytes, the test above)."""
+    from pipeline import nets
+
+    rng = np.random.default_rng(0)
+    for k, want in ((3, 1), (nets.SPLIT_MIN_NETWORKS - 1, 1), (nets.SPLIT_MIN_NETWORKS, 2), (28, 2)):
+        x = rng.uniform(-1, 1, (k, 40, 4)).astype(np.float32)
+        gs = nets._groups(x, x[:, :, :2], TrainConfig(hidden_layers=1, hidden_units=4), None, None,
+                          None)
+        assert len(gs) == want and sorted(np.concatenate([g.nets for g in gs]).tolist()) == list(range(k))
+
+
 def test_groups_keep_coupled_experts_together_and_stop_as_one_model(monkeypatch):
     """Where validation judges each expert on the pairs it wins among all experts (routes
     without validation routes), or ``cover`` weighs pairs by the winner, the experts stay
@@ -381,6 +397,8 @@ def test_groups_keep_coupled_experts_together_and_stop_as_one_model(monkeypatch)
     import dataclasses
 
     from pipeline import nets
+
+    monkeypatch.setattr(nets, "SPLIT_MIN_NETWORKS", 0)  # toy sizes: split them all the same
 
     xr, yr, valid = _toy_routes()
     vx, vy, vv = _toy_routes(n=30, seed=5)
