@@ -45,8 +45,7 @@ class BatchedMLP:
     """K independent MLPs (in -> hidden x L -> out, ReLU) evaluated as one.
 
     All weights and biases live in one flat tensor (views per layer), so Adam
-    updates every parameter of every network with a handful of element-wise
-    ops.  Gradients are computed by hand (:meth:`backward`), which costs a
+    updates every parameter of every network in one fused kernel call.  Gradients are computed by hand (:meth:`backward`), which costs a
     third of autograd's per-step overhead at this size; a test checks them
     against autograd.
     """
@@ -134,7 +133,8 @@ class Adam:
     ``torch.optim.Adam(fused=True)``.
 
     The kernel computes whole vectors, and a buffer's last elements that fill no whole
-    vector by scalar code, whose rounding differs.  So the buffers (BatchedMLP's
+    vector by scalar code, whose rounding differs (its parallel chunks are whole 64-byte
+    units, so only the buffer's end has such a tail).  So the buffers (BatchedMLP's
     ``flat_buf`` and ``grad_buf``) are padded with zeros to a multiple of
     :data:`ADAM_ALIGN` floats: every parameter then takes the vector path wherever it
     sits, and a network's numbers stay independent of which others share its buffer
@@ -152,11 +152,9 @@ class Adam:
         self.lr, self.b1, self.b2, self.eps = lr, betas[0], betas[1], eps
         self.m = torch.zeros_like(flat)
         self.v = torch.zeros_like(flat)
-        self.t = 0
         self._steps = torch.zeros(())  # the kernel's step count (a float tensor, as torch keeps it)
 
     def step(self, lr: float | None = None) -> None:
-        self.t += 1
         self._steps += 1
         torch._fused_adam_([self.flat], [self.grad], [self.m], [self.v], [], [self._steps],
                            lr=self.lr if lr is None else lr, beta1=self.b1, beta2=self.b2,

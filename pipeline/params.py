@@ -97,8 +97,8 @@ class TrainParams:
     hidden_layers: int = spec(4, kind=int, lo=1, hi=16)
     hidden_units: int = spec(30, kind=int, lo=1, hi=4096)
     batch_size: int = spec(50, kind=int, lo=1)
-    lr: float = spec(0.003, kind=float, lo=1e-7, hi=1.0)
-    max_epochs: int = spec(300, kind=int, lo=1)
+    lr: float = spec(0.006, kind=float, lo=1e-7, hi=1.0)
+    max_epochs: int = spec(150, kind=int, lo=1)
     patience: int = spec(0, kind=int, lo=0, doc="stop after N epochs without validation gain; 0: never")
     experts: int = spec(1, kind=int, lo=1, hi=16,
                         doc="K hierarchies trained winner-takes-all; recall returns the shortest "

@@ -88,7 +88,8 @@ def test_padded_adam_gives_a_parameter_the_same_bytes_wherever_it_sits():
         out.append(flat[offset:offset + n].clone())
         assert not flat[:offset].any() and not flat[offset + n:].any()  # the padding stays zero
     assert torch.equal(out[0], out[1])
-    # unpadded, the same parameters are the buffer's last 7, which take the scalar path
+    # unpadded, the same parameters end the buffer: its last 7 (AVX2's 8-float vectors) or
+    # 15 (AVX-512's 16) take the scalar path
     raw, grad = start.clone(), torch.zeros(n)
     m, v, steps = torch.zeros(n), torch.zeros(n), torch.zeros(())
 
@@ -98,9 +99,9 @@ def test_padded_adam_gives_a_parameter_the_same_bytes_wherever_it_sits():
                            weight_decay=0.0, eps=1e-8, amsgrad=False, maximize=False)
 
     _adam_run(step, grad, n)
-    assert torch.equal(raw[:120], out[0][:120])  # whole vectors: the same bytes
-    assert torch.allclose(raw[120:], out[0][120:], atol=1e-6)
-    assert not torch.equal(raw[120:], out[0][120:])  # the tail's rounding differs: why the padding
+    assert torch.equal(raw[:112], out[0][:112])  # whole vectors of either width: the same bytes
+    assert torch.allclose(raw[112:], out[0][112:], atol=1e-6)
+    assert not torch.equal(raw[112:], out[0][112:])  # the tail's rounding differs: why the padding
 
 
 def test_training_keeps_adams_moments_out_of_subnormals():
