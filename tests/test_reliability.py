@@ -329,8 +329,10 @@ def _forkserver_children(root_pid: int) -> list[int]:
     return [p for p in tree if procs[p][0] in servers]
 
 
-def _killer(root_pid, stop, limit):
+def _killer(root_pid, stop, limit, planning=None):
     killed = []
+    if planning is not None:  # the probe's workers come and go first: wait for the planning
+        planning.wait(120)
     while not stop.is_set() and len(killed) < limit:
         for pid in _forkserver_children(root_pid):
             if pid not in killed:
@@ -350,17 +352,31 @@ def _sample_200(ws, **plan):
 
 
 def _plan_while_killing(ws, limit: int):
-    """Run the plan stage while killing up to ``limit`` of its worker processes."""
+    """Run the plan stage while killing up to ``limit`` of its worker processes, from the
+    moment the planning (not the probe before it) reports its start: a probe worker killed
+    after its tiny job holds no chunk, and the stage rightly reports nothing."""
     proc = subprocess.Popen([*PIPELINE, "run", "plan"], cwd=ws.path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    stop = threading.Event()
-    killed = []
-    t = threading.Thread(target=lambda: killed.extend(_killer(proc.pid, stop, limit)))
+                            stderr=subprocess.PIPE, text=True, bufsize=1)
+    stop, planning = threading.Event(), threading.Event()
+    lines, killed = [], []
+
+    def read():
+        for line in proc.stderr:
+            lines.append(line)
+            if line.lstrip().startswith("plan: 0/"):
+                planning.set()
+        planning.set()  # (the stage ended without planning: let the killer go)
+
+    reader = threading.Thread(target=read)
+    t = threading.Thread(target=lambda: killed.extend(_killer(proc.pid, stop, limit, planning)))
+    reader.start()
     t.start()
-    _, err = proc.communicate(timeout=300)
+    proc.stdout.read()
+    proc.wait(timeout=300)
+    reader.join()
     stop.set()
     t.join()
-    return proc.returncode, err, killed
+    return proc.returncode, "".join(lines), killed
 
 
 def test_a_killed_worker_is_retried_and_nothing_is_lost(ws):
