@@ -276,7 +276,7 @@ def read_metadata(path) -> dict:
     except FileNotFoundError:
         raise ArtifactError(f"{p}: not found; run the stage that makes it first "
                             f"(`pipeline run all`)") from None
-    except (pa.ArrowException, OSError) as exc:
+    except (pa.ArrowException, OSError, UnicodeDecodeError) as exc:  # (a damaged column name)
         raise ArtifactError(f"{p}: not a readable Parquet file ({_first_line(exc)}); it may be "
                             f"truncated or corrupted: rerun the stage that makes it") from None
 
