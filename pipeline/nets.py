@@ -45,9 +45,9 @@ class BatchedMLP:
     """K independent MLPs (in -> hidden x L -> out, ReLU) evaluated as one.
 
     All weights and biases live in one flat tensor (views per layer), so Adam
-    updates every parameter of every network in one fused kernel call.  Gradients are computed by hand (:meth:`backward`), which costs a
-    third of autograd's per-step overhead at this size; a test checks them
-    against autograd.
+    updates every parameter of every network in one fused kernel call.  Gradients
+    are computed by hand (:meth:`backward`), which costs a third of autograd's
+    per-step overhead at this size; a test checks them against autograd.
     """
 
     def __init__(self, k: int, n_in: int, n_out: int, hidden_layers: int, hidden_units: int,
@@ -172,9 +172,11 @@ def train_batched(x_train, y_train, x_val, y_val, cfg: TrainConfig, assign_init=
 
     The networks are trained in two groups (:func:`_groups`; one if they are few), each one
     batched model, which with ``threads`` >= 2 run side by side in two threads (torch
-    releases the GIL in its kernels).  A group holds whole units of the training: every expert's own networks (with
-    routes the experts are independent), or all experts together (winner-takes-all couples
-    them), and single shared networks, balanced by count.  Where the experts cover only the
+    releases the GIL in its kernels).  A group holds whole units of the training: every
+    expert's own networks (with routes the experts are independent), or all experts
+    together (where routes come with a coupling), and single shared networks, balanced
+    by count; winner-takes-all without routes exchanges each epoch's winners across the
+    groups (:class:`_Exchange`).  Where the experts cover only the
     top nodes, the shared deeper networks are a training of their own (seed + 2: they learn
     every pair's own route and never depend on the experts), so each network draws its
     initial weights and its mini-batch order from its own training's seed whichever group
@@ -368,6 +370,8 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=
     bins = [[] for _ in range(GROUPS if k >= SPLIT_MIN_NETWORKS else 1)]
     for u in sorted(units, key=lambda u: (-len(u), u[0])):  # largest first, into the emptier bin
         min(bins, key=lambda b: sum(map(len, b))).append(u)
+    holders = sum(1 for b in bins if any(bool((expert[u] >= 0).any()) for u in b))
+    exchange = k_exp > 1 and routes is None and holders > 1  # winner-takes-all, split experts
     out = []
     for b in bins:
         if not b:
@@ -383,11 +387,7 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=
         out.append(_Group(nets=nets, node=node[nets], expert=expert[nets],
                           stream=np.array([local[t] for t in stream[nets]], dtype=np.int64),
                           gens=copies, init=_to_flat(init[torch.as_tensor(nets)], sizes),
-                          warm=warm, assign_init=assign_init, exchange=False))
-    holders = sum(1 for g in out if (g.expert >= 0).any())
-    if k_exp > 1 and routes is None and holders > 1:  # winner-takes-all over split experts
-        for g in out:
-            g.exchange = True
+                          warm=warm, assign_init=assign_init, exchange=exchange))
     return out
 
 
@@ -537,15 +537,6 @@ def _cover_weights(assign, expert, cover):
                        torch.tensor(1.0)).expand(len(expert), len(assign)).clone()
 
 
-def _val_loss(model, xv, yv, expert_t, expert, k_exp):
-    """Per network, the validation MSE (an expert's networks on the pairs its expert wins; a
-    shared network on all pairs)."""
-    sq = ((model.forward(xv) - yv) ** 2).mean(dim=2)  # (K*M, Nv)
-    if k_exp == 1:
-        return sq.mean(dim=1)
-    return _val_won(sq, _val_sums(sq, expert_t, k_exp).argmin(dim=0), expert_t, expert, k_exp)
-
-
 def _val_sums(sq, expert_t, k_exp):
     """(K, Nv): each expert's validation errors summed over its networks (inf: absent)."""
     own = expert_t >= 0
@@ -553,7 +544,8 @@ def _val_sums(sq, expert_t, k_exp):
 
 
 def _val_won(sq, won, expert_t, expert, k_exp):
-    """Per network, the validation MSE given each validation pair's winning expert."""
+    """Per network, the validation MSE given each validation pair's winning expert: an
+    expert's networks on the pairs it wins, a shared network on all pairs."""
     wv = _weights(won, expert, k_exp, 0.0)
     n_won = wv.sum(dim=1)
     # an expert that wins no validation pair is judged on all of them
@@ -711,10 +703,12 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, group, routes=None, val_routes=
     def validation():  # a generator: winner-takes-all across groups exchanges the winners
         if multi and val_routes is not None:
             return _val_loss_routes(model, vtable, expert_t, k_exp, xv, yv)
-        if not group.exchange:
-            return _val_loss(model, xv, yv, expert_t, expert, k_exp)
-        sq = ((model.forward(xv) - yv) ** 2).mean(dim=2)
-        sums = yield _Exchange(_val_sums(sq, expert_t, k_exp))
+        sq = ((model.forward(xv) - yv) ** 2).mean(dim=2)  # (nets, Nv)
+        if k_exp == 1:
+            return sq.mean(dim=1)
+        sums = _val_sums(sq, expert_t, k_exp)
+        if group.exchange:  # every group's experts
+            sums = yield _Exchange(sums)
         return _val_won(sq, sums.argmin(dim=0), expert_t, expert, k_exp)
 
     single = len(group.gens) == 1
