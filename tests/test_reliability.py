@@ -329,10 +329,9 @@ def _forkserver_children(root_pid: int) -> list[int]:
     return [p for p in tree if procs[p][0] in servers]
 
 
-def _killer(root_pid, stop, limit, planning=None):
+def _killer(root_pid, stop, limit, planning):
     killed = []
-    if planning is not None:  # the probe's workers come and go first: wait for the planning
-        planning.wait(120)
+    planning.wait(120)  # the probe's workers come and go first: wait for the planning
     while not stop.is_set() and len(killed) < limit:
         for pid in _forkserver_children(root_pid):
             if pid not in killed:
