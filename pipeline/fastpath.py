@@ -635,3 +635,45 @@ def route_alternatives(verts, counts, rows, donors, low, high, box_lo, box_hi, s
                 continue
             out[a, r, :m2] = short[:m2]
             out_counts[a, r] = m2
+
+
+@njit(cache=True, parallel=True)
+def distinct_routes(primary, hps, cc, half, max_alternatives, tol, keep):
+    """Per pair a: which of its candidate routes ``hps[a, r]`` (``cc[a, r] > 0``: a valid one)
+    to keep, greedily in order r = 0, 1, ...: a candidate is kept when, at some point, it
+    lies more than ``tol`` half-widths away from the pair's own route ``primary[a]`` and
+    from every candidate kept before it, and fewer than ``max_alternatives`` are kept.
+    Writes the kept r's into ``keep[a, :count]``; returns the counts.  The rule of a
+    numpy ``all(np.abs((hp - k) / half).max() > tol for k in kept)`` loop, the same
+    answers (a NaN difference counts as near, as numpy's max makes it)."""
+    n, n_r, m, dim = hps.shape
+    counts = np.zeros(n, dtype=np.int64)
+    for a in prange(n):
+        c = 0
+        for r in range(n_r):
+            if cc[a, r] == 0 or c + 1 > max_alternatives:
+                continue
+            far = _far(hps[a, r], primary[a], half, tol)
+            q = 0
+            while far and q < c:
+                far = _far(hps[a, r], hps[a, keep[a, q]], half, tol)
+                q += 1
+            if far:
+                keep[a, c] = r
+                c += 1
+        counts[a] = c
+    return counts
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _far(p, q, half, tol):
+    """max |(p - q) / half| > tol, with numpy's max semantics (any NaN: not far)."""
+    far = False
+    for v in range(p.shape[0]):
+        for c in range(p.shape[1]):
+            d = abs((p[v, c] - q[v, c]) / half[c])
+            if d != d:
+                return False
+            if d > tol:
+                far = True
+    return far

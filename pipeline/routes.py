@@ -34,9 +34,10 @@ from types import SimpleNamespace
 import numpy as np
 
 from .dataset import hierarchical_points_many, hierarchical_points_padded, node_fractions, ragged
-from .fastpath import Obstacles, consensus_round, knn, route_alternatives
+from .fastpath import Obstacles, consensus_round, distinct_routes, knn, route_alternatives
 
 MIN_GAIN = 1e-3  # a route is adopted only if it shortens the path by more than 0.1%
+SAME_ROUTE = 0.1  # routes whose points all lie within this many half-widths are one route
 
 
 def _obstacles(env, grow: float) -> Obstacles:
@@ -61,7 +62,7 @@ def consistent_routes(env, paths: list, rounds: int, neighbours: int):
     feats = np.hstack([(verts[:, 0] - low) / (high - low), (ends - low) / (high - low)])
     nn = knn(np.ascontiguousarray(feats), neighbours)
     obs = _obstacles(env, env.inflation)
-    before = np.array([_length(verts[i, :counts[i]]) for i in range(n)])
+    before = _lengths(verts, counts)
     for _ in range(rounds):
         out = np.zeros_like(verts)
         out_counts = np.zeros_like(counts)
@@ -74,15 +75,21 @@ def consistent_routes(env, paths: list, rounds: int, neighbours: int):
         if changed == 0:
             break
     new = [verts[i, :counts[i]].copy() for i in range(n)]
-    after = np.array([_length(p) for p in new])
+    after = _lengths(verts, counts)
     stats["pairs_rerouted"] = int((after < before * (1 - MIN_GAIN)).sum())
     stats["mean_length_before"] = float(before.mean())
     stats["mean_length_after"] = float(after.mean())
     return new, stats
 
 
-def _length(p) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))) if len(p) > 1 else 0.0
+def _lengths(verts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Lengths of the padded paths ``verts[i, :counts[i]]``, in one pass (a numpy call chain
+    per path cost 0.7 s at 10,000 pairs)."""
+    if verts.shape[1] < 2:
+        return np.zeros(len(verts))
+    seg = np.linalg.norm(np.diff(verts, axis=1), axis=2)
+    seg[np.arange(seg.shape[1])[None, :] >= (counts - 1)[:, None]] = 0.0
+    return seg.sum(axis=1)
 
 
 def oracle_rates(env, paths: list, depths, grow: float = 0.0) -> dict:
@@ -177,15 +184,11 @@ def alternative_routes(env, routes: list, depth: int, neighbours: int, donors: i
         route_alternatives(verts, counts, rows, donor, *obs.args(), ratio, cand, cc)
         hps = hierarchical_points_padded(cand.reshape(-1, *cand.shape[2:]), cc.reshape(-1),
                                          depth).reshape(hi - lo, donor.shape[1], m, dim)
+        keep = np.zeros((hi - lo, max(1, min(max_alternatives, donor.shape[1]))), dtype=np.int64)
+        n_kept = distinct_routes(np.ascontiguousarray(primary[lo:hi]), hps, cc, half,
+                                 max_alternatives, SAME_ROUTE, keep)
         for a, i in enumerate(rows):
-            kept = [primary[i]]
-            for r in range(donor.shape[1]):
-                if cc[a, r] == 0 or len(kept) > max_alternatives:
-                    continue
-                hp = hps[a, r]
-                if all(np.abs((hp - k) / half).max() > 0.1 for k in kept):
-                    kept.append(hp)
-            out.append(np.stack(kept[1:]) if len(kept) > 1 else empty[i])
+            out.append(hps[a, keep[a, :n_kept[a]]] if n_kept[a] else empty[i])
     counts_alt = np.array([len(a) for a in out])
     stats = {"pairs_with_alternatives": int((counts_alt > 0).sum()),
              "mean_alternatives": float(counts_alt.mean()), "max_alternatives": int(counts_alt.max()),

@@ -328,6 +328,34 @@ class TestAlternativeRoutes:
         none, _ = alternative_routes(env, paths_, 3, 6, 4, 1.3, 0, 0)
         assert all(len(x) == 0 for x in none)
 
+    def test_distinct_routes_is_the_greedy_rule(self):
+        """The compiled choice of distinct routes answers as the numpy loop it replaced,
+        NaN included (numpy's max of a NaN difference is NaN: not far)."""
+        from pipeline.fastpath import distinct_routes
+
+        rng = np.random.default_rng(5)
+        n, n_r, m, dim, tol = 300, 9, 5, 2, 0.1
+        half = np.array([1.0, 2.0])
+        primary = rng.uniform(-1, 1, (n, m, dim))
+        # candidates near the pair's own route, near each other, or far: all three occur
+        hps = primary[:, None] + rng.choice([0.0, 0.05, 0.3], (n, n_r, 1, 1)) * rng.normal(size=(n, n_r, m, dim))
+        cc = rng.integers(0, 3, (n, n_r))
+        hps[7, 0], cc[7, 0] = primary[7] + 1.0, 1  # far from everything, but one NaN difference
+        hps[7, 0, 1, 0] = np.nan
+        for max_alt in (1, 3, 9):
+            keep = np.zeros((n, max_alt), dtype=np.int64)
+            counts = distinct_routes(primary, hps, cc, half, max_alt, tol, keep)
+            for a in range(n):
+                kept, idx = [primary[a]], []
+                for r in range(n_r):
+                    if cc[a, r] == 0 or len(kept) > max_alt:
+                        continue
+                    if all(np.abs((hps[a, r] - k) / half).max() > tol for k in kept):
+                        kept.append(hps[a, r])
+                        idx.append(r)
+                assert keep[a, :counts[a]].tolist() == idx
+            assert (counts == 0).any() and (counts.max() > 1) == (max_alt > 1)  # the cases differ
+
     def test_table_round_trip(self):
         from pipeline.dataset import midpoint_table
         from pipeline.routes import alternative_routes
