@@ -23,14 +23,24 @@ def _plt():
     return plt
 
 
-def _save(fig, target: Path) -> None:
+def _png(fig) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight", metadata={"Software": None})
     _plt().close(fig)
-    art.write_bytes(target, buf.getvalue())
+    return buf.getvalue()
+
+
+def _save(fig, target: Path) -> None:
+    art.write_bytes(target, _png(fig))
 
 
 def learning_curves(target: Path, curves: dict, k: int) -> None:
+    art.write_bytes(target, learning_curves_png(curves, k))
+
+
+def learning_curves_png(curves: dict, k: int) -> bytes:
+    """The learning curves (``curves``: epoch, train, val lists as the train stage keeps
+    them) of ``k`` networks as PNG bytes."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4.2))
     epochs = np.asarray(curves["epoch"])
@@ -56,7 +66,7 @@ def learning_curves(target: Path, curves: dict, k: int) -> None:
     ax.set_title("Learning curves: training (solid) and validation (dashed)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(ncol=2 if k > 3 else 1, fontsize=7)
-    _save(fig, target)
+    return _png(fig)
 
 
 # ---------------------------------------------------------------------------
@@ -182,3 +192,19 @@ def midpoints_plot(target: Path, env, true_pts: np.ndarray, recalled_pts: np.nda
     fig.suptitle("Points of the recalled paths against the dataset's own (test pairs"
                  + (", x-y view" if env.dimension >= 3 else "") + ")", fontsize=10)
     _save(fig, target)
+
+
+def _curves_child(argv: list[str]) -> int:
+    """The child of :class:`pipeline.training.CurvesPlot` (argv: its package root and the
+    parent's pid): read {"curves", "k"} as JSON on stdin, write the PNG to stdout."""
+    import json
+    import signal
+    import sys
+
+    from .procs import die_with_parent
+
+    die_with_parent(signal.SIGKILL, int(argv[1]))  # never outlive the train stage
+    doc = json.loads(sys.stdin.buffer.read())
+    sys.stdout.buffer.write(learning_curves_png(doc["curves"], int(doc["k"])))
+    sys.stdout.buffer.flush()
+    return 0

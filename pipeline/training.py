@@ -154,7 +154,7 @@ def normalise_inputs(x: np.ndarray, env: Environment) -> np.ndarray:
 
 
 def save_model(model_dir: Path, model, curves, info, env, depth, params: Params, scale,
-               dataset_md5: str, split: dict, gate=None) -> None:
+               dataset_md5: str, split: dict, gate=None, curves_png: "CurvesPlot | None" = None) -> None:
     from safetensors.numpy import save as st_save
 
     weights = {k: v.numpy() for k, v in model.state_dict().items()}
@@ -218,10 +218,56 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
         "weights_sha256": hashlib.sha256(blob).hexdigest(),
     }
     art.write_json(model_dir / "card.json", card)
-    write_curves_plot(model_dir / "learning_curves.png", curves, k)
+    png = curves_png.result() if curves_png is not None else None
+    if png is None:  # no child, or it failed: draw here (the same bytes)
+        from .plots import learning_curves_png
+
+        png = learning_curves_png(curves, k)
+    art.write_bytes(model_dir / "learning_curves.png", png)
 
 
-def write_curves_plot(target: Path, curves: dict, k: int) -> None:
-    from .plots import learning_curves
+class CurvesPlot:
+    """The learning-curves PNG drawn by a child process (:func:`pipeline.plots._curves_child`)
+    while this one goes on, e.g. with the gate's training: starting matplotlib and drawing
+    took 1.3 s of the train stage's critical path.  :meth:`result` waits for the bytes;
+    None where the child failed (the caller then draws them itself).  The child dies with
+    this process."""
 
-    learning_curves(target, curves, k)
+    def __init__(self, curves: dict, k: int):
+        import json
+        import os
+        import subprocess
+        import sys
+
+        self.proc = None
+        try:
+            root = str(Path(__file__).resolve().parent.parent)  # this very package, whatever the cwd
+            code = ("import sys; sys.path.insert(0, sys.argv[1]); from pipeline.plots import "
+                    "_curves_child; sys.exit(_curves_child(sys.argv[1:]))")
+            self.proc = subprocess.Popen([sys.executable, "-c", code, root, str(os.getpid())],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         stderr=subprocess.DEVNULL)
+            self.proc.stdin.write(json.dumps({"curves": curves, "k": k}).encode())
+            self.proc.stdin.close()
+        except (OSError, ValueError):
+            self.close()
+
+    def result(self) -> bytes | None:
+        if self.proc is None:
+            return None
+        out, ok = b"", False
+        try:
+            out = self.proc.stdout.read()
+            ok = self.proc.wait() == 0 and out.startswith(b"\x89PNG")
+        except (OSError, ValueError):
+            pass
+        self.close()
+        return out if ok else None
+
+    def close(self) -> None:
+        if self.proc is not None:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            self.proc.stdout.close()
+        self.proc = None

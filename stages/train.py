@@ -19,9 +19,9 @@ from pipeline.params import Params
 from pipeline.progress import say
 from pipeline.seeds import derive_seed
 from pipeline.stage_main import stage_main
-from pipeline.training import (GATE_LAYERS, GATE_UNITS, MidpointData, first_routes, normalise,
-                               normalise_inputs, offset_targets, route_clusters, route_tables,
-                               save_model, split_pairs)
+from pipeline.training import (GATE_LAYERS, GATE_UNITS, CurvesPlot, MidpointData, first_routes,
+                               normalise, normalise_inputs, offset_targets, route_clusters,
+                               route_tables, save_model, split_pairs)
 
 
 def gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals):
@@ -120,21 +120,17 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         info["warm_start"] = {"derived_from": {"path": paths.MODEL_DIR, "md5": warm_md5},
                               "epochs": tp.warm_epochs, "patience": tp.warm_patience,
                               "lr": tp.warm_lr}
-    dim = env.dimension
-    gate = None
-    if tp.experts > 1:  # the gate warm-starts too where the previous model has one of its shape
-        gate_flat = warm[2] if warm is not None else None
-        gate = train_gate(model, xn, yo, tr, va, cfg if gate_flat is None else warm_cfg, env,
-                          depth, scale, data.x[0, :, :dim], data.x[0, :, dim:], init_flat=gate_flat)
-        if warm is not None:
-            info["warm_start"]["gate"] = "warm" if gate_flat is not None else "cold"
-    if gate is not None:
-        info["gate_accuracy"] = gate[1]
-    with art.atomic_dir(root / paths.MODEL_DIR) as model_dir:  # the whole folder, or nothing
-        save_model(model_dir, model, curves, info, env, depth, params, scale,
-                   dataset_md5=md5_file(root / paths.MIDPOINTS),
-                   split={"n_train": len(train_ids), "n_val": len(val_ids), "n_test": len(test_ids),
-                          "test_pair_ids": test_ids.tolist()}, gate=gate[0] if gate else None)
+    plot = CurvesPlot(curves, model.k)  # drawn beside the gate's training
+    try:
+        gate = _gate(tp, cfg, warm_cfg, warm, model, xn, yo, tr, va, env, depth, scale, data, info)
+        with art.atomic_dir(root / paths.MODEL_DIR) as model_dir:  # the whole folder, or nothing
+            save_model(model_dir, model, curves, info, env, depth, params, scale,
+                       dataset_md5=md5_file(root / paths.MIDPOINTS),
+                       split={"n_train": len(train_ids), "n_val": len(val_ids), "n_test": len(test_ids),
+                              "test_pair_ids": test_ids.tolist()}, gate=gate[0] if gate else None,
+                       curves_png=plot)
+    finally:
+        plot.close()
     art.write_json(root / paths.TRAIN_TIMING, {
         "train_seconds": info["train_seconds"], "epochs_run": info["epochs_run"],
         "steps": info["steps"], "networks": data.k, "train_pairs": len(train_ids),
@@ -152,6 +148,21 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         f"best validation epochs {info['best_epochs']}")
     return {**info, "final_val": final_val}
 
+
+
+def _gate(tp, cfg, warm_cfg, warm, model, xn, yo, tr, va, env, depth, scale, data, info):
+    """The experts' gate (None with one expert); it warm-starts too where the previous model
+    has one of its shape."""
+    if tp.experts <= 1:
+        return None
+    dim = env.dimension
+    gate_flat = warm[2] if warm is not None else None
+    gate = train_gate(model, xn, yo, tr, va, cfg if gate_flat is None else warm_cfg, env,
+                      depth, scale, data.x[0, :, :dim], data.x[0, :, dim:], init_flat=gate_flat)
+    if warm is not None:
+        info["warm_start"]["gate"] = "warm" if gate_flat is not None else "cold"
+    info["gate_accuracy"] = gate[1]
+    return gate
 
 def previous_weights(root: Path, cfg: TrainConfig, m: int, n_in: int, n_out: int):
     """The previous model's parameters as one flat vector, when its networks have exactly

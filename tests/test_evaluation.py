@@ -117,6 +117,18 @@ def test_run_all_end_to_end(request, fixture, tmp_path):
     for png in ("paths.png", "midpoints.png", "learning_curves.png"):
         data = ws.file(f"{paths.PLOTS}/{png}").read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    # the learning curves, drawn once by the train stage's child process: the bytes that
+    # drawing them here from the model's learning_curves.parquet gives
+    from pipeline.plots import learning_curves_png
+
+    lc = pl.read_parquet(ws.file(paths.LEARNING_CURVES)).sort(["epoch", "network"])
+    k = lc["network"].max()
+    curves = {"epoch": lc["epoch"].unique(maintain_order=True).to_list(),
+              "train": lc["train_loss"].to_numpy().reshape(-1, k).tolist(),
+              "val": lc["val_loss"].to_numpy().reshape(-1, k).tolist()}
+    drawn = learning_curves_png(curves, k)
+    assert ws.file(f"{paths.MODEL_DIR}/learning_curves.png").read_bytes() == drawn
+    assert ws.file(f"{paths.PLOTS}/learning_curves.png").read_bytes() == drawn
     card = json.loads(ws.file(paths.MODEL_CARD).read_text())
     # depth 2 lies within the experts' own levels: every expert has all 3 networks
     assert card["networks"] == 3 * card["experts"] and card["split"]["n_test"] == 8
@@ -159,3 +171,20 @@ def test_recall_rejects_points_outside_or_in_obstacles(finished, tmp_path):
     assert out.returncode == 2 and "comma-separated numbers" in out.stderr
     out = ws2d.cli("recall", "--start", "-0.8,0.8,0", "--goal", "0.8,-0.8")
     assert out.returncode == 2 and "expected 2 coordinates" in out.stderr
+
+
+def test_curves_plot_child_draws_the_same_bytes_and_a_failed_child_falls_back(monkeypatch):
+    import sys
+
+    from pipeline.plots import learning_curves_png
+    from pipeline.training import CurvesPlot
+
+    rng = np.random.default_rng(0)
+    curves = {"epoch": [1, 2, 3], "train": rng.uniform(0.01, 1, (3, 2)).tolist(),
+              "val": rng.uniform(0.01, 1, (3, 2)).tolist()}
+    inline = learning_curves_png(curves, 2)
+    assert CurvesPlot(curves, 2).result() == inline  # a real child process
+    monkeypatch.setattr(sys, "executable", "/bin/false")  # a child that fails at once
+    failed = CurvesPlot(curves, 2)
+    assert failed.result() is None
+    failed.close()  # closing twice is harmless
