@@ -117,6 +117,7 @@ stages:
       - smooth
     outs:
       - data/paths_smooth.parquet
+      - data/smooth_restarts.parquet
   midpoints:
     desc: "Hierarchical arc-length midpoints: one training table per network"
     cmd: python -m stages.midpoints

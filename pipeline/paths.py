@@ -7,6 +7,7 @@ ENDPOINTS = "data/endpoints.parquet"
 PATHS_RAW = "data/paths_raw.parquet"
 PATHS_FILTERED = "data/paths_filtered.parquet"
 PATHS_SMOOTH = "data/paths_smooth.parquet"
+SMOOTH_RESTARTS = "data/smooth_restarts.parquet"  # every restart smoothed: what plan.reuse reuses
 MIDPOINTS = "data/midpoints.parquet"
 PLAN_TIMING = "reports/plan_timing.json"
 FILTER_REPORT = "reports/filter.json"

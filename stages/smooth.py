@@ -14,6 +14,7 @@ import hashlib
 from pipeline import artifacts as art
 from pipeline import paths, reuse
 from pipeline.env import load_env
+from pipeline.errors import ArtifactError
 from pipeline.geometry import path_length
 from pipeline.parallel import run_chunks
 from pipeline.params import Params
@@ -29,6 +30,29 @@ def _smooth_schema(dim: int) -> pa.Schema:
                       ("raw_length", pa.float64()), ("length", pa.float64()),
                       ("start", art.point_type(dim)), ("goal", art.point_type(dim)),
                       ("states", art.path_type(dim))])
+
+
+def _restart_schema(dim: int) -> pa.Schema:
+    """Every smoothed restart: the key of its raw path (restart, md5 of its states' float64
+    bytes) and its smoothed path; an incremental run takes from it what it needs again."""
+    return pa.schema([("pair_id", pa.int64()), ("restart", pa.int32()),
+                      ("raw_md5", pa.binary(16)), ("length", pa.float64()),
+                      ("states", art.path_type(dim))])
+
+
+def _raw_md5(states) -> bytes:
+    return hashlib.md5(np.ascontiguousarray(states, dtype=np.float64).tobytes()).digest()
+
+
+def _restart_table(rows, dim: int) -> pa.Table:
+    """rows: (pair_id, restart, raw md5, length, (m, dim) path), in the order written."""
+    return pa.table({
+        "pair_id": pa.array([r[0] for r in rows], pa.int64()),
+        "restart": pa.array([r[1] for r in rows], pa.int32()),
+        "raw_md5": pa.array([r[2] for r in rows], pa.binary(16)),
+        "length": pa.array([r[3] for r in rows], pa.float64()),
+        "states": art.paths_array([r[4] for r in rows], dim),
+    }, schema=_restart_schema(dim))
 
 
 def iter_pair_groups(pf: "art.StreamedParquet", max_pairs: int):
@@ -61,18 +85,18 @@ def _smooth_jobs(env, params: Params, src: "art.StreamedParquet", tag=("smooth",
         items = [(int(i), int(r), s.tolist()) for i, r, s in
                  zip(t.column("pair_id").to_numpy(), t.column("restart").to_numpy(),
                      art.column_paths(t, "states"))]
+        keys = list(zip(t.column("pair_id").to_pylist(), t.column("restart").to_pylist()))
         yield {"op": smooth_chunk, "env": env.canonical_json(), "seed": derive_seed(params.seed, *tag, c),
                "planner": planner_kwargs(params.plan), "steps": list(params.smooth.steps),
                "items": items, "chunk": c, "units": len(set(i for i, _, _ in items)),
-               "raw_length": dict(zip(zip(t.column("pair_id").to_pylist(), t.column("restart").to_pylist()),
-                                      t.column("length").to_pylist()))}
+               "raw_length": dict(zip(keys, t.column("length").to_pylist())),
+               "raw_md5": {k: _raw_md5(st) for k, st in zip(keys, art.column_paths(t, "states"))}}
 
 
 def _best_table(rows, raw_length: dict, dim: int, keep: str) -> pa.Table:
+    """rows: (pair_id, restart, length, (m, dim) smoothed path) of whole pairs."""
     best, n_cand = {}, {}
-    for p_id, r, sm in rows:
-        arr = np.asarray(sm, dtype=float).reshape(-1, dim)
-        length = path_length(arr)
+    for p_id, r, length, arr in rows:
         n_cand[p_id] = n_cand.get(p_id, 0) + 1
         cur = best.get(p_id)
         if cur is None or (keep == "shortest" and length < cur[1]):
@@ -97,7 +121,8 @@ def run_smooth(params: Params, root: Path = Path(".")) -> dict:
         prev = reuse.previous_version(root, "smooth", paths.PATHS_SMOOTH)
         prev_in = reuse.previous_version(root, "smooth", paths.PATHS_FILTERED, section="deps")
         if prev is not None and prev_in is not None:
-            return run_smooth_incremental(params, root, env, prev, prev_in)
+            prev_every = reuse.previous_version(root, "smooth", paths.SMOOTH_RESTARTS)
+            return run_smooth_incremental(params, root, env, prev, prev_in, prev_every)
         say("smooth: reuse: no previous version in the cache; smoothing every pair")
     src = art.StreamedParquet(root / paths.PATHS_FILTERED, "raw_paths", env)
     dim = env.dimension
@@ -106,18 +131,28 @@ def run_smooth(params: Params, root: Path = Path(".")) -> dict:
     n_out, len_sum, raw_sum, most = 0, 0.0, 0.0, 0
     jobs = _smooth_jobs(env, params, src)
 
+    raw_md5s: dict = {}
+
     def tracked():
         for job in jobs:
             raw_lengths[job["chunk"]] = job.pop("raw_length")
+            raw_md5s[job["chunk"]] = job.pop("raw_md5")
             yield job
 
     meta_stats: dict = {}
-    meta = art.make_metadata("smooth_paths", "smooth",
-                             {**params.section_dict("smooth"), "planner": params.section_dict("plan")},
-                             env, params.seed, meta_stats)
-    with art.ParquetSink(root / paths.PATHS_SMOOTH, _smooth_schema(dim), meta) as sink:
+    section = {**params.section_dict("smooth"), "planner": params.section_dict("plan")}
+    meta = art.make_metadata("smooth_paths", "smooth", section, env, params.seed, meta_stats)
+    meta_r = art.make_metadata("smooth_restarts", "smooth", section, env, params.seed)
+    with art.ParquetSink(root / paths.PATHS_SMOOTH, _smooth_schema(dim), meta) as sink, \
+            art.ParquetSink(root / paths.SMOOTH_RESTARTS, _restart_schema(dim), meta_r) as every:
         for c, rows in enumerate(run_chunks(tracked(), params.resources, "smooth", total=n_pairs)):
-            t = _best_table(rows, raw_lengths.pop(c), dim, params.smooth.keep)
+            md5s = raw_md5s.pop(c)
+            done = []
+            for p_id, r, sm in rows:
+                arr = np.asarray(sm, dtype=float).reshape(-1, dim)
+                done.append((p_id, r, path_length(arr), arr))
+            every.write(_restart_table([(p, r, md5s[(p, r)], ln, a) for p, r, ln, a in done], dim))
+            t = _best_table(done, raw_lengths.pop(c), dim, params.smooth.keep)
             sink.write(t)
             n_out += len(t)
             len_sum += float(pc.sum(t.column("length")).as_py() or 0)
@@ -155,14 +190,17 @@ def _ends_key(start, goal) -> bytes:
     return np.asarray(start, dtype=np.float64).tobytes() + np.asarray(goal, dtype=np.float64).tobytes()
 
 
-def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in) -> dict:
+def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in, prev_every=None) -> dict:
     """Smooth only the restarts the previous version has not smoothed.
 
     A pair's previous smoothed path stands when the restart it came from is
     still among the pair's inputs, unchanged, and the path is collision-free
     against the new inflated obstacles; then only the pair's new restarts are
-    smoothed and the shortest wins.  Otherwise all its restarts are smoothed
-    again.  A function of (previous version, its input, the new input, env, params).
+    smoothed and the shortest wins.  Otherwise each of its restarts is taken from
+    the previous run's every smoothed restart (``prev_every``, ``data/smooth_restarts.parquet``)
+    where the same raw path was smoothed there and the result is still collision-free,
+    and smoothed again where not; the shortest wins.  A function of (previous versions,
+    the previous input, the new input, env, params).
     """
     dim = env.dimension
     cur, _ = art.read_table(root / paths.PATHS_FILTERED, "raw_paths", env)
@@ -183,6 +221,21 @@ def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in) -> di
     for pid, fp in zip(pf_pid.tolist(), pf_fp):
         ps_best_fp.setdefault(pid, {})[fp[:4]] = fp
     by_ends = {_ends_key(p[0], p[-1]): j for j, p in enumerate(ps_paths)}
+    # the previous run's every smoothed restart, by its raw path's key, where still clear
+    known: dict = {}
+    if prev_every is not None:
+        try:
+            pe, _ = art.read_table(prev_every[0], "smooth_restarts", None)
+        except ArtifactError:
+            pe = None
+        if pe is not None and len(pe):
+            pe_paths = art.column_paths(pe, "states")
+            pe_ok = reuse.paths_free(reuse.inflated_obstacles(env), pe_paths, dim)
+            pe_len = pe.column("length").to_numpy()
+            for r, md5, ln, st, ok in zip(pe.column("restart").to_pylist(), pe.column("raw_md5").to_pylist(),
+                                          pe_len.tolist(), pe_paths, pe_ok):
+                if ok:
+                    known[int(r).to_bytes(4, "little", signed=True) + md5] = (ln, st)
     # the current input, pair by pair
     pid = cur.column("pair_id").to_numpy()
     fps = _fingerprints(cur)
@@ -205,17 +258,43 @@ def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in) -> di
                 keep[p] = j
                 counts["pairs_partly" if new else "pairs_kept"] += 1
                 continue
-        todo[lo:hi] = True
+        for k in range(lo, hi):  # every restart, from the previous run where it was smoothed there
+            if fps[k] not in known:
+                todo[k] = True
         counts["pairs_redone"] += 1
     counts["restarts_smoothed"] = int(todo.sum())
+    counts["restarts_reused"] = 0
     counts["restarts"] = int(len(pid))
     sub = cur.filter(pa.array(todo))
     raw_len = dict(zip(zip(pid.tolist(), cur.column("restart").to_pylist()), cur.column("length").to_pylist()))
     n_cand = {int(pid[lo]): int(hi - lo) for lo, hi in bounds}
     best = {}
+    restarts_col = cur.column("restart").to_pylist()
+    every: dict = {}  # row of the input -> (length, smoothed path): the new smooth_restarts
+
+    def offer(p_id, r, length, arr):
+        cur_best = best.get(p_id)
+        if (cur_best is None or (params.smooth.keep == "shortest" and length < cur_best[1])
+                or (length == cur_best[1] and r < cur_best[0])):
+            best[p_id] = (int(r), length, arr, raw_len[(p_id, r)])
+
     for p, j in keep.items():
         best[p] = (int(ps_restart[j]), float(prev_s.column("length")[j].as_py()), ps_paths[j],
                    float(prev_s.column("raw_length")[j].as_py()))
+    row_of = {}
+    for lo, hi in bounds:
+        p = int(pid[lo])
+        for k in range(lo, hi):
+            row_of[(p, restarts_col[k])] = k
+            hit = known.get(fps[k])
+            if hit is not None:
+                every[k] = hit
+                if p not in keep:  # a redone pair's restart, smoothed before
+                    offer(p, restarts_col[k], hit[0], hit[1])
+                    counts["restarts_reused"] += 1
+        if p in keep:  # its previous best, whose restart is among the inputs, unchanged
+            r_best = best[p][0]
+            every.setdefault(row_of[(p, r_best)], (best[p][1], best[p][2]))
     if len(sub):
         total = len(set(sub.column("pair_id").to_pylist()))
         # chunks of about chunk_size * restarts restarts, as a fresh run's (often one or two
@@ -227,16 +306,15 @@ def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in) -> di
         def stripped():
             for job in jobs:
                 job.pop("raw_length")
+                job.pop("raw_md5")
                 yield job
 
         for rows in run_chunks(stripped(), params.resources, "smooth", total=total):
             for p_id, r, sm in rows:
                 arr = np.asarray(sm, dtype=float).reshape(-1, dim)
                 length = path_length(arr)
-                cur_best = best.get(p_id)
-                if (cur_best is None or (params.smooth.keep == "shortest" and length < cur_best[1])
-                        or (length == cur_best[1] and r < cur_best[0])):
-                    best[p_id] = (int(r), length, arr, raw_len[(p_id, r)])
+                every[row_of[(p_id, r)]] = (length, arr)
+                offer(p_id, r, length, arr)
     ids = sorted(best)
     table = pa.table({
         "pair_id": pa.array(ids, pa.int64()),
@@ -252,12 +330,22 @@ def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in) -> di
     meta = art.make_metadata("smooth_paths", "smooth",
                              {**params.section_dict("smooth"), "planner": params.section_dict("plan")},
                              env, params.seed, derived)
-    with art.ParquetSink(root / paths.PATHS_SMOOTH, _smooth_schema(dim), meta) as sink:
+    meta_r = art.make_metadata("smooth_restarts", "smooth",
+                               {**params.section_dict("smooth"), "planner": params.section_dict("plan")},
+                               env, params.seed, {"derived_from": {"path": paths.SMOOTH_RESTARTS,
+                                                                   "md5": prev_every[1] if prev_every else None}})
+    rows_known = sorted(every)
+    with art.ParquetSink(root / paths.PATHS_SMOOTH, _smooth_schema(dim), meta) as sink, \
+            art.ParquetSink(root / paths.SMOOTH_RESTARTS, _restart_schema(dim), meta_r) as sink_r:
         for lo in range(0, len(table), 8192):
             sink.write(table.slice(lo, 8192))
+        for lo in range(0, len(rows_known), 8192):
+            sink_r.write(_restart_table([(int(pid[k]), restarts_col[k], fps[k][4:], every[k][0], every[k][1])
+                                         for k in rows_known[lo:lo + 8192]], dim))
     mean = float(np.mean(table.column("length").to_numpy())) if len(table) else 0.0
     say(f"smooth: reused {base_md5[:8]}: {counts['pairs_kept']} pairs kept as they were, "
-        f"{counts['pairs_partly']} with new restarts, {counts['pairs_redone']} smoothed again; "
+        f"{counts['pairs_partly']} with new restarts, {counts['pairs_redone']} chosen again "
+        f"({counts['restarts_reused']} of their restarts smoothed before); "
         f"{counts['restarts_smoothed']} of {counts['restarts']} restarts smoothed")
     say(f"smooth: {len(table)} pairs, mean length {mean:.3f}")
     return {"pairs": len(table), "mean_length": mean, **derived}

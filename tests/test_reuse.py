@@ -124,6 +124,41 @@ def test_incremental_plan_keeps_valid_solves_and_says_so(edited):
     assert reuse.paths_free(reuse.inflated_obstacles(env), sm, 2).all()
 
 
+def _by_pair(table):
+    out = {}
+    for p, ln, st in zip(table.column("pair_id").to_pylist(), table.column("length").to_pylist(),
+                         art.column_paths(table, "states")):
+        out.setdefault(p, []).append((ln, st))
+    return out
+
+
+def test_incremental_smooth_takes_restarts_smoothed_before_and_keeps_them_all(edited, tmp_path):
+    ws = edited["ws"]
+    env = _env(edited["moved"])
+    counts = _meta(ws.file("data/paths_smooth.parquet"))["extra"]["reuse"]
+    every = pq.read_table(ws.file("data/smooth_restarts.parquet"))
+    meta = _meta(ws.file("data/smooth_restarts.parquet"))["extra"]
+    assert meta["derived_from"]["path"] == "data/smooth_restarts.parquet"
+    # the pairs chosen again took their unchanged restarts from the previous run, smoothed
+    # only the rest; every restart smoothed now or before is kept for the next edit
+    assert counts["pairs_redone"] > 0 and counts["restarts_reused"] > 0
+    assert counts["restarts_smoothed"] + counts["restarts_reused"] <= counts["restarts"]
+    assert len(every) >= counts["restarts_smoothed"] + counts["restarts_reused"]
+    assert reuse.paths_free(reuse.inflated_obstacles(env), art.column_paths(every, "states"), 2).all()
+    # each pair's path is the shortest of its restarts' smoothed paths
+    best = pq.read_table(ws.file("data/paths_smooth.parquet"))
+    rows = _by_pair(every)
+    for p, ln, st in zip(best.column("pair_id").to_pylist(), best.column("length").to_pylist(),
+                         art.column_paths(best, "states")):
+        shortest = min(rows[p], key=lambda r: r[0])
+        assert ln == shortest[0] and np.array_equal(st, shortest[1])
+    # a fresh run keeps every restart of its input, smoothed
+    fresh, _ = _ws(tmp_path, "fresh", edited["moved"])
+    fresh.cli("run", "smooth", check=True)
+    n_in = len(pq.read_table(fresh.file("data/paths_filtered.parquet"), columns=["pair_id"]))
+    assert len(pq.read_table(fresh.file("data/smooth_restarts.parquet"))) == n_in
+
+
 def test_status_and_diff_explain_the_incremental_version(edited):
     ws = edited["ws"]
     ws2 = type(ws)(edited["tmp"] / "copy")
