@@ -51,7 +51,7 @@ train:
   reuse: none          # warm: start from the previous model (and gate) when it has the same shape
   warm_epochs: 30      # ... and train this many epochs (a fifth of max_epochs), the rate decaying from warm_lr
   warm_patience: 10    # ... or stop sooner, after this many epochs without validation gain
-  warm_lr: 0.001
+  warm_lr: 0.002       # ... a third of lr: on an added disc (10,000 pairs) better than 0.001 and 0.006
 
 evaluate:
   planner: RRT

@@ -114,7 +114,7 @@ class TrainParams:
                             doc="with reuse warm: the epochs of that schedule (the learning rate "
                                 "decays from warm_lr to 0 over them, with lr_decay)")
     warm_patience: int = spec(10, kind=int, lo=1, doc="with reuse warm: epochs without gain before stopping")
-    warm_lr: float = spec(0.001, kind=float, lo=1e-7, hi=1.0,
+    warm_lr: float = spec(0.002, kind=float, lo=1e-7, hi=1.0,
                           doc="with reuse warm: the first learning rate (below lr: Adam's first "
                               "steps at the full rate throw a trained model off its optimum)")
 
