@@ -312,9 +312,11 @@ def derivation_lines(meta: dict) -> list[str]:
                      f"with the new obstacles, {r['freed_space_pairs']} pairs near freed space, "
                      f"{r['new_pairs']} new pairs, {r['unsolved_solves']} unsolved before")
     elif "pairs_kept" in r:
+        again = (f" ({r['restarts_reused']} of their restarts smoothed before)"
+                 if "restarts_reused" in r else "")  # older versions did not count them
         lines.append(f"reuse: {r['pairs_kept']} pairs kept, {r['pairs_partly']} with new restarts, "
-                     f"{r['pairs_redone']} smoothed again ({r['restarts_smoothed']} of "
-                     f"{r['restarts']} restarts smoothed)")
+                     f"{r['pairs_redone']} chosen again{again}; {r['restarts_smoothed']} of "
+                     f"{r['restarts']} restarts smoothed")
     return lines
 
 
