@@ -15,11 +15,15 @@ import os
 import shutil
 from pathlib import Path
 
+from . import paths
 from .dag import Dag
 from .errors import ArtifactError
 from .hashing import STATE_DIR, HashInfo, Hasher
 
 IMPORTS = f"{STATE_DIR}/imports.json"
+# outputs that only their own stage reads again (plan.reuse), so a shared dataset of that
+# stage is its other output alone: data/paths_smooth.parquet imports without them
+REUSE_STORES = frozenset({paths.SMOOTH_RESTARTS})
 
 
 def read_imports(root: Path) -> dict:
@@ -127,7 +131,9 @@ def import_dataset(dag: Dag, src: Path, env) -> str:
     if stage not in dag.stages:
         raise ArtifactError(f"{src}: made by stage '{stage}', which this pipeline does not have")
     st = dag.stages[stage]
-    cached = [o for o in st.outs if o not in st.uncached]  # uncached outs are side reports
+    # uncached outs are side reports; a reuse store is read back only by the stage's own
+    # incremental run, through the version dvc.lock records, never while an import stands
+    cached = [o for o in st.outs if o not in st.uncached and o not in REUSE_STORES]
     if len(cached) != 1 or not cached[0].endswith(".parquet"):
         raise ArtifactError(f"{src}: is one of the outputs of stage '{stage}' ({', '.join(cached)}), "
                             f"not its whole output; importing it would leave the others stale or "

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401  (pa.compute: not loaded by every artefact's path here)
 import pyarrow.parquet as pq
 
 from . import artifacts as art

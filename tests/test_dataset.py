@@ -88,6 +88,7 @@ def test_artifacts_carry_their_provenance(ws2d):
     for rel, kind, stage in [(paths.ENDPOINTS, "endpoints", "sample"),
                              (paths.PATHS_RAW, "raw_paths", "plan"),
                              (paths.PATHS_SMOOTH, "smooth_paths", "smooth"),
+                             (paths.SMOOTH_RESTARTS, "smooth_restarts", "smooth"),
                              (paths.MIDPOINTS, "midpoints", "midpoints")]:
         meta = art.read_metadata(ws2d.file(rel))
         assert meta["schema_version"] == art.SCHEMA_VERSION
@@ -101,12 +102,14 @@ def test_artifacts_carry_their_provenance(ws2d):
         assert len(lmln) == 10 and all(json.loads(v) is not None for v in lmln.values())  # JSON, all
     out = ws2d.cli("inspect", paths.MIDPOINTS, check=True).stdout
     assert "kind: midpoints" in out and "env_name: tiny2d" in out and "network: int32" in out
+    out = ws2d.cli("inspect", paths.SMOOTH_RESTARTS, check=True).stdout  # in a fresh process
+    assert "kind: smooth_restarts" in out and "points per row" in out
 
 
 def test_outputs_identical_for_one_and_two_workers_and_reruns(ws2d):
     run_dataset(ws2d)
     outs = [paths.ENDPOINTS, paths.PATHS_RAW, paths.PATHS_FILTERED, paths.PATHS_SMOOTH,
-            paths.MIDPOINTS]
+            paths.SMOOTH_RESTARTS, paths.MIDPOINTS]
     first = {o: md5(ws2d.file(o)) for o in outs}
     run_dataset(ws2d)  # same seed again
     assert {o: md5(ws2d.file(o)) for o in outs} == first

@@ -154,6 +154,20 @@ def test_diff_of_params_metrics_and_two_files(finished, tmp_path):
     assert bad.returncode != 0 and "no recorded run 'run:99'" in bad.stderr
 
 
+def test_import_shared_smoothed_paths(finished, tmp_path):
+    """The smooth stage's dataset imports alone: its restart store is only its own."""
+    shared = tmp_path / "smooth.parquet"
+    shared.write_bytes(finished.file(paths.PATHS_SMOOTH).read_bytes())
+    from conftest import make_workspace
+    (tmp_path / "other").mkdir()
+    other = make_workspace(tmp_path / "other")
+    other.write_params(other.write_env(TINY_2D))
+    assert "as the output of stage 'smooth'" in other.cli("import", str(shared), check=True).stdout
+    out = other.cli("run", "midpoints", check=True).stdout
+    assert "Running stage 'plan'" not in out and "Running stage 'midpoints'" in out
+    assert other.file(paths.MIDPOINTS).read_bytes() == finished.file(paths.MIDPOINTS).read_bytes()
+
+
 def test_import_a_shared_dataset(finished, tmp_path):
     shared = tmp_path / "shared.parquet"  # a dataset someone made with TINY_2D's params
     shared.write_bytes(finished.file(paths.MIDPOINTS).read_bytes())
