@@ -195,8 +195,8 @@ def midpoints_plot(target: Path, env, true_pts: np.ndarray, recalled_pts: np.nda
 
 
 def _curves_child(argv: list[str]) -> int:
-    """The child of :class:`pipeline.training.CurvesPlot` (argv: its package root and the
-    parent's pid): read {"curves", "k"} as JSON on stdin, write the PNG to stdout."""
+    """The child of :class:`pipeline.training.CurvesPlot` (argv: its package root, the
+    parent's pid, a JSON file of {"curves", "k"}): write the PNG to stdout."""
     import json
     import signal
     import sys
@@ -204,7 +204,8 @@ def _curves_child(argv: list[str]) -> int:
     from .procs import die_with_parent
 
     die_with_parent(signal.SIGKILL, int(argv[1]))  # never outlive the train stage
-    doc = json.loads(sys.stdin.buffer.read())
+    with open(argv[2]) as fh:
+        doc = json.load(fh)
     sys.stdout.buffer.write(learning_curves_png(doc["curves"], int(doc["k"])))
     sys.stdout.buffer.flush()
     return 0

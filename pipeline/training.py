@@ -233,41 +233,61 @@ class CurvesPlot:
     None where the child failed (the caller then draws them itself).  The child dies with
     this process."""
 
+    TIMEOUT_S = 120  # a child that takes longer is killed, and the plot drawn here
+
     def __init__(self, curves: dict, k: int):
         import json
         import os
         import subprocess
         import sys
+        import tempfile
 
-        self.proc = None
+        self.proc = self.out = self.data = None
+        # the curves go through a file: a pipe holds 64 KiB, the default training's curves
+        # 150 KB, and writing them would wait for the child to start
         try:
+            fd, self.data = tempfile.mkstemp(prefix="lmln-curves-", suffix=".json")
+            with os.fdopen(fd, "w") as fh:
+                json.dump({"curves": curves, "k": k}, fh)
             root = str(Path(__file__).resolve().parent.parent)  # this very package, whatever the cwd
             code = ("import sys; sys.path.insert(0, sys.argv[1]); from pipeline.plots import "
                     "_curves_child; sys.exit(_curves_child(sys.argv[1:]))")
-            self.proc = subprocess.Popen([sys.executable, "-c", code, root, str(os.getpid())],
-                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            self.out = tempfile.TemporaryFile()
+            self.proc = subprocess.Popen([sys.executable, "-c", code, root, str(os.getpid()), self.data],
+                                         stdin=subprocess.DEVNULL, stdout=self.out,
                                          stderr=subprocess.DEVNULL)
-            self.proc.stdin.write(json.dumps({"curves": curves, "k": k}).encode())
-            self.proc.stdin.close()
         except (OSError, ValueError):
             self.close()
 
     def result(self) -> bytes | None:
         if self.proc is None:
             return None
-        out, ok = b"", False
+        import subprocess
+
+        png, ok = b"", False
         try:
-            out = self.proc.stdout.read()
-            ok = self.proc.wait() == 0 and out.startswith(b"\x89PNG")
-        except (OSError, ValueError):
-            pass
+            ok = self.proc.wait(timeout=self.TIMEOUT_S) == 0
+            self.out.seek(0)
+            png = self.out.read()
+            ok = ok and png.startswith(b"\x89PNG")
+        except (OSError, ValueError, subprocess.TimeoutExpired):
+            ok = False
         self.close()
-        return out if ok else None
+        return png if ok else None
 
     def close(self) -> None:
-        if self.proc is not None:
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait()
-            self.proc.stdout.close()
+        import os
+
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
         self.proc = None
+        if self.out is not None:
+            self.out.close()
+            self.out = None
+        if self.data is not None:
+            try:
+                os.unlink(self.data)
+            except OSError:
+                pass
+            self.data = None

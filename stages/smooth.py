@@ -121,9 +121,13 @@ def run_smooth(params: Params, root: Path = Path(".")) -> dict:
         prev = reuse.previous_version(root, "smooth", paths.PATHS_SMOOTH)
         prev_in = reuse.previous_version(root, "smooth", paths.PATHS_FILTERED, section="deps")
         if prev is not None and prev_in is not None:
-            prev_every = reuse.previous_version(root, "smooth", paths.SMOOTH_RESTARTS)
-            return run_smooth_incremental(params, root, env, prev, prev_in, prev_every)
-        say("smooth: reuse: no previous version in the cache; smoothing every pair")
+            if _made_with(prev[0], params):
+                prev_every = reuse.previous_version(root, "smooth", paths.SMOOTH_RESTARTS)
+                return run_smooth_incremental(params, root, env, prev, prev_in, prev_every)
+            say("smooth: reuse: the previous version was made with other smooth or plan params "
+                "or another seed; smoothing every pair")
+        else:
+            say("smooth: reuse: no previous version in the cache; smoothing every pair")
     src = art.StreamedParquet(root / paths.PATHS_FILTERED, "raw_paths", env)
     dim = env.dimension
     n_pairs = len(pc.unique(src.columns(["pair_id"]).column("pair_id")))
@@ -140,7 +144,7 @@ def run_smooth(params: Params, root: Path = Path(".")) -> dict:
             yield job
 
     meta_stats: dict = {}
-    section = {**params.section_dict("smooth"), "planner": params.section_dict("plan")}
+    section = _section(params)
     meta = art.make_metadata("smooth_paths", "smooth", section, env, params.seed, meta_stats)
     meta_r = art.make_metadata("smooth_restarts", "smooth", section, env, params.seed)
     with art.ParquetSink(root / paths.PATHS_SMOOTH, _smooth_schema(dim), meta) as sink, \
@@ -190,6 +194,20 @@ def _ends_key(start, goal) -> bytes:
     return np.asarray(start, dtype=np.float64).tobytes() + np.asarray(goal, dtype=np.float64).tobytes()
 
 
+def _section(params: Params) -> dict:
+    return {**params.section_dict("smooth"), "planner": params.section_dict("plan")}
+
+
+def _made_with(prev_path: Path, params: Params) -> bool:
+    """Whether the previous version was smoothed with these params and seed: a path smoothed
+    with other steps, planner settings or seed is not what this run would make from it."""
+    try:
+        meta = art.read_metadata(prev_path)
+    except ArtifactError:
+        return False
+    return meta.get("params") == _section(params) and meta.get("seed") == params.seed
+
+
 def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in, prev_every=None) -> dict:
     """Smooth only the restarts the previous version has not smoothed.
 
@@ -223,12 +241,18 @@ def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in, prev_
     by_ends = {_ends_key(p[0], p[-1]): j for j, p in enumerate(ps_paths)}
     # the previous run's every smoothed restart, by its raw path's key, where still clear
     known: dict = {}
+    pe = None
     if prev_every is not None:
         try:
             pe, _ = art.read_table(prev_every[0], "smooth_restarts", None)
-        except ArtifactError:
-            pe = None
-        if pe is not None and len(pe):
+        except ArtifactError as exc:
+            say(f"smooth: reuse: the previous restart store is not readable ({exc}); the pairs "
+                f"that choose again smooth all their restarts")
+    else:
+        say("smooth: reuse: the previous version has no restart store (an older run); the pairs "
+            "that choose again smooth all their restarts")
+    if pe is not None:
+        if len(pe):
             pe_paths = art.column_paths(pe, "states")
             pe_ok = reuse.paths_free(reuse.inflated_obstacles(env), pe_paths, dim)
             pe_len = pe.column("length").to_numpy()
@@ -326,14 +350,15 @@ def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in, prev_
         "goal": art.points_array(np.array([best[i][2][-1] for i in ids]).reshape(-1, dim)),
         "states": art.paths_array([best[i][2] for i in ids], dim),
     }, schema=_smooth_schema(dim))
-    derived = {"derived_from": {"path": paths.PATHS_SMOOTH, "md5": base_md5}, "reuse": counts}
+    derived = {"derived_from": {"path": paths.PATHS_SMOOTH, "md5": base_md5}, "reuse": counts,
+               "restarts_from": ({"path": paths.SMOOTH_RESTARTS, "md5": prev_every[1]}
+                                 if pe is not None else None)}
     meta = art.make_metadata("smooth_paths", "smooth",
-                             {**params.section_dict("smooth"), "planner": params.section_dict("plan")},
+                             _section(params),
                              env, params.seed, derived)
-    meta_r = art.make_metadata("smooth_restarts", "smooth",
-                               {**params.section_dict("smooth"), "planner": params.section_dict("plan")},
-                               env, params.seed, {"derived_from": {"path": paths.SMOOTH_RESTARTS,
-                                                                   "md5": prev_every[1] if prev_every else None}})
+    meta_r = art.make_metadata("smooth_restarts", "smooth", _section(params), env, params.seed,
+                               {"derived_from": derived["restarts_from"]
+                                or {"path": paths.PATHS_SMOOTH, "md5": base_md5}})
     rows_known = sorted(every)
     with art.ParquetSink(root / paths.PATHS_SMOOTH, _smooth_schema(dim), meta) as sink, \
             art.ParquetSink(root / paths.SMOOTH_RESTARTS, _restart_schema(dim), meta_r) as sink_r:

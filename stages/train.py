@@ -120,8 +120,9 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         info["warm_start"] = {"derived_from": {"path": paths.MODEL_DIR, "md5": warm_md5},
                               "epochs": tp.warm_epochs, "patience": tp.warm_patience,
                               "lr": tp.warm_lr}
-    plot = CurvesPlot(curves, model.k)  # drawn beside the gate's training
+    plot = None
     try:
+        plot = CurvesPlot(curves, model.k)  # drawn beside the gate's training
         gate = _gate(tp, cfg, warm_cfg, warm, model, xn, yo, tr, va, env, depth, scale, data, info)
         with art.atomic_dir(root / paths.MODEL_DIR) as model_dir:  # the whole folder, or nothing
             save_model(model_dir, model, curves, info, env, depth, params, scale,
@@ -130,7 +131,8 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                               "test_pair_ids": test_ids.tolist()}, gate=gate[0] if gate else None,
                        curves_png=plot)
     finally:
-        plot.close()
+        if plot is not None:
+            plot.close()
     art.write_json(root / paths.TRAIN_TIMING, {
         "train_seconds": info["train_seconds"], "epochs_run": info["epochs_run"],
         "steps": info["steps"], "networks": data.k, "train_pairs": len(train_ids),

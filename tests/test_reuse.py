@@ -159,6 +159,19 @@ def test_incremental_smooth_takes_restarts_smoothed_before_and_keeps_them_all(ed
     assert len(pq.read_table(fresh.file("data/smooth_restarts.parquet"))) == n_in
 
 
+def test_incremental_smooth_needs_the_same_params(edited, tmp_path):
+    """Paths smoothed with other steps are not what this run would make: a fresh smoothing."""
+    ws = type(edited["ws"])(tmp_path / "steps")
+    shutil.copytree(edited["ws"].path, ws.path)
+    params = yaml.safe_load(ws.file("params.yaml").read_text())
+    params["smooth"]["steps"] = ["reduce_vertices"]
+    ws.file("params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    out = ws.cli("run", "smooth", check=True)
+    assert "made with other smooth or plan params" in out.stdout + out.stderr
+    assert "derived_from" not in _meta(ws.file("data/paths_smooth.parquet"))["extra"]
+    assert "derived_from" not in _meta(ws.file("data/smooth_restarts.parquet"))["extra"]
+
+
 def test_status_and_diff_explain_the_incremental_version(edited):
     ws = edited["ws"]
     ws2 = type(ws)(edited["tmp"] / "copy")
