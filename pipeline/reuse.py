@@ -63,6 +63,20 @@ def _locked(root: Path, stage: str, section: str, rel: str) -> str | None:
     return None
 
 
+# how to reuse, not what a solve or a smoothing is: a change of these keeps the previous version
+HOW_TO_REUSE = ("reuse", "reuse_gain")
+
+
+def made_with(meta: dict, section: dict, seed) -> bool:
+    """Whether an artefact's recorded params (its metadata) are ``section`` and its seed
+    ``seed``, apart from the reuse settings (also inside nested sections): a solve or a
+    smoothing made with other params is not what this run would make, so not reused."""
+    def strip(d):
+        return {k: strip(v) for k, v in d.items() if k not in HOW_TO_REUSE} if isinstance(d, dict) else d
+
+    return strip(meta.get("params")) == strip(section) and meta.get("seed") == seed
+
+
 def previous_version(root: Path, stage: str, rel: str, section: str = "outs"):
     """``(path, md5)`` of the version of ``rel`` that ``stage``'s lock entry records
     (``section`` ``outs`` or ``deps``), found in a cache or, when its bytes match,

@@ -125,7 +125,7 @@ def run_plan(params: Params, root: Path = Path(".")) -> dict:
     del table
     p = params.plan
     if p.reuse == "valid" and not reuse.forced():
-        base = _previous(root, env)
+        base = _previous(root, env, params)
         if base is not None:
             return run_plan_incremental(params, root, env, pair_ids, starts, goals, *base)
     n_chunks = -(-len(pair_ids) // p.chunk_size)
@@ -194,7 +194,7 @@ def run_plan(params: Params, root: Path = Path(".")) -> dict:
 # plan.reuse: valid
 
 
-def _previous(root: Path, env: Environment):
+def _previous(root: Path, env: Environment, params: Params):
     """The previous version of this stage's output and its endpoints, or None (then: fresh)."""
     prev = reuse.previous_version(root, "plan", paths.PATHS_RAW)
     prev_ends = reuse.previous_version(root, "plan", paths.ENDPOINTS, section="deps")
@@ -203,6 +203,10 @@ def _previous(root: Path, env: Environment):
         return None
     meta = art.read_metadata(prev[0])
     art.check_metadata(prev[0], meta, "raw_paths", None)
+    if not reuse.made_with(meta, params.section_dict("plan"), params.seed):
+        say("plan: reuse: the previous version was planned with other plan params or another "
+            "seed; planning every pair")
+        return None
     raw = meta["env"]  # the canonical JSON, parsed or not by decode_metadata
     old_env = env_from_json(raw if isinstance(raw, str) else json.dumps(raw))
     if old_env.dimension != env.dimension or old_env.bounds != env.bounds:

@@ -125,7 +125,7 @@ def run_smooth(params: Params, root: Path = Path(".")) -> dict:
                 prev_every = reuse.previous_version(root, "smooth", paths.SMOOTH_RESTARTS)
                 return run_smooth_incremental(params, root, env, prev, prev_in, prev_every)
             say("smooth: reuse: the previous version was made with other smooth or plan params "
-                "or another seed; smoothing every pair")
+                "(reuse settings aside) or another seed; smoothing every pair")
         else:
             say("smooth: reuse: no previous version in the cache; smoothing every pair")
     src = art.StreamedParquet(root / paths.PATHS_FILTERED, "raw_paths", env)
@@ -205,7 +205,7 @@ def _made_with(prev_path: Path, params: Params) -> bool:
         meta = art.read_metadata(prev_path)
     except ArtifactError:
         return False
-    return meta.get("params") == _section(params) and meta.get("seed") == params.seed
+    return reuse.made_with(meta, _section(params), params.seed)
 
 
 def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in, prev_every=None) -> dict:

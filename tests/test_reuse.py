@@ -172,6 +172,22 @@ def test_incremental_smooth_needs_the_same_params(edited, tmp_path):
     assert "derived_from" not in _meta(ws.file("data/smooth_restarts.parquet"))["extra"]
 
 
+def test_incremental_plan_needs_the_same_plan_params_but_not_the_same_reuse_settings(edited, tmp_path):
+    ws = type(edited["ws"])(tmp_path / "gain")
+    shutil.copytree(edited["ws"].path, ws.path)
+    _edit(ws, edited["rel"], BASE)
+    params = yaml.safe_load(ws.file("params.yaml").read_text())
+    params["plan"]["reuse_gain"] = 0.05  # how to reuse: the previous solves still stand
+    ws.file("params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    ws.cli("run", "plan", check=True)
+    assert "derived_from" in _meta(ws.file("data/paths_raw.parquet"))["extra"]
+    params["plan"]["goal_bias"] = 0.1  # what a solve is: plan every pair again
+    ws.file("params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    out = ws.cli("run", "plan", check=True)
+    assert "planned with other plan params" in out.stdout + out.stderr
+    assert "derived_from" not in _meta(ws.file("data/paths_raw.parquet"))["extra"]
+
+
 def test_status_and_diff_explain_the_incremental_version(edited):
     ws = edited["ws"]
     ws2 = type(ws)(edited["tmp"] / "copy")
