@@ -44,6 +44,11 @@ def _raw_md5(states) -> bytes:
     return hashlib.md5(np.ascontiguousarray(states, dtype=np.float64).tobytes()).digest()
 
 
+def _restart_key(restart) -> bytes:
+    """A restart index as the first 4 bytes of a fingerprint (:func:`_fingerprints`)."""
+    return int(restart).to_bytes(4, "little", signed=True)
+
+
 def _restart_table(rows, dim: int) -> pa.Table:
     """rows: (pair_id, restart, raw md5, length, (m, dim) path), in the order written."""
     return pa.table({
@@ -186,7 +191,7 @@ class _OneTable:
 
 
 def _fingerprints(table: pa.Table) -> list[bytes]:
-    return [r.to_bytes(4, "little", signed=True) + hashlib.md5(np.ascontiguousarray(st).tobytes()).digest()
+    return [_restart_key(r) + _raw_md5(st)
             for r, st in zip(table.column("restart").to_pylist(), art.column_paths(table, "states"))]
 
 
@@ -259,7 +264,7 @@ def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in, prev_
             for r, md5, ln, st, ok in zip(pe.column("restart").to_pylist(), pe.column("raw_md5").to_pylist(),
                                           pe_len.tolist(), pe_paths, pe_ok):
                 if ok:
-                    known[int(r).to_bytes(4, "little", signed=True) + md5] = (ln, st)
+                    known[_restart_key(r) + md5] = (ln, st)
     # the current input, pair by pair
     pid = cur.column("pair_id").to_numpy()
     fps = _fingerprints(cur)
@@ -274,7 +279,7 @@ def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in, prev_
         j = by_ends.get(_ends_key(states[lo][0], states[lo][-1]))
         if j is not None and ps_ok[j]:
             old_pid = int(ps_pid[j])
-            best_fp = ps_best_fp.get(old_pid, {}).get(int(ps_restart[j]).to_bytes(4, "little", signed=True))
+            best_fp = ps_best_fp.get(old_pid, {}).get(_restart_key(ps_restart[j]))
             if best_fp is not None and best_fp in fps[lo:hi]:
                 seen = prev_rows.get(old_pid, set())
                 new = [k for k in range(lo, hi) if fps[k] not in seen]

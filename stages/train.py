@@ -123,7 +123,16 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     plot = None
     try:
         plot = CurvesPlot(curves, model.k)  # drawn beside the gate's training
-        gate = _gate(tp, cfg, warm_cfg, warm, model, xn, yo, tr, va, env, depth, scale, data, info)
+        gate = None
+        if tp.experts > 1:  # the gate warm-starts too where the previous model has one of its shape
+            dim = env.dimension
+            gate_flat = warm[2] if warm is not None else None
+            gate = train_gate(model, xn, yo, tr, va, cfg if gate_flat is None else warm_cfg, env,
+                              depth, scale, data.x[0, :, :dim], data.x[0, :, dim:],
+                              init_flat=gate_flat)
+            if warm is not None:
+                info["warm_start"]["gate"] = "warm" if gate_flat is not None else "cold"
+            info["gate_accuracy"] = gate[1]
         with art.atomic_dir(root / paths.MODEL_DIR) as model_dir:  # the whole folder, or nothing
             save_model(model_dir, model, curves, info, env, depth, params, scale,
                        dataset_md5=md5_file(root / paths.MIDPOINTS),
@@ -151,20 +160,6 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     return {**info, "final_val": final_val}
 
 
-
-def _gate(tp, cfg, warm_cfg, warm, model, xn, yo, tr, va, env, depth, scale, data, info):
-    """The experts' gate (None with one expert); it warm-starts too where the previous model
-    has one of its shape."""
-    if tp.experts <= 1:
-        return None
-    dim = env.dimension
-    gate_flat = warm[2] if warm is not None else None
-    gate = train_gate(model, xn, yo, tr, va, cfg if gate_flat is None else warm_cfg, env,
-                      depth, scale, data.x[0, :, :dim], data.x[0, :, dim:], init_flat=gate_flat)
-    if warm is not None:
-        info["warm_start"]["gate"] = "warm" if gate_flat is not None else "cold"
-    info["gate_accuracy"] = gate[1]
-    return gate
 
 def previous_weights(root: Path, cfg: TrainConfig, m: int, n_in: int, n_out: int):
     """The previous model's parameters as one flat vector, when its networks have exactly
