@@ -194,14 +194,21 @@ def _point(text: str, name: str):
 @click.option("--json", "as_json", is_flag=True, help="Print the path as JSON.")
 @click.option("--repair", is_flag=True,
               help="If no recalled candidate is collision-free, replan its failing segments with OMPL.")
-def recall(model_dir, start, goal, as_json, repair):
+@click.option("--full-depth", is_flag=True,
+              help="Run every network of the hierarchy (the paper's recall) instead of "
+                   "straightening the spans whose chord keeps the environment's clearance.")
+def recall(model_dir, start, goal, as_json, repair, full_depth):
     """Recall a whole path from the trained networks, in microseconds, verified exactly
-    against the obstacles: prints the path, then (on stderr) whether it is collision-free."""
+    against the obstacles: prints the path, then (on stderr) whether it is collision-free.
+
+    Recall is adaptive: a span of the path whose straight chord keeps the environment's
+    inflation clear of every obstacle is left straight, and the networks below it are
+    not run (--full-depth runs them all)."""
     from .recall import load_model
 
     model = load_model(Path(model_dir))
     s, g = _point(start, "start"), _point(goal, "goal")
-    path, verified = model.recall_checked(s, g)
+    path, verified = model.recall_checked(s, g, adaptive=not full_depth)
     how = "network" if verified else "none"
     if not verified and repair:
         path, how = _repair_one(model, path)

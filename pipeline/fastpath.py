@@ -26,36 +26,55 @@ from numba import njit, prange
 
 
 MAX_MIXES = 64  # choices of experts above the last expert level that _mixed tries (K at 2 levels)
+PLAN_BLOCK = 64  # queries per block of _plan_many: each block allocates its scratch once
 
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _dense(W, b, layer, net, x, y, relu, n_out, n_in):
-    """y = W[layer, net, :n_out, :n_in] x + b[layer, net, :n_out] (ReLU where ``relu``): four
+    """y = W[layer, net, :n_out, :n_in] x + b[layer, net, :n_out] (ReLU where ``relu``): eight
     outputs per pass over x, each a contiguous dot product that the compiler vectorises
-    (fastmath lets it reorder the sum); four at once hide the latency of each sum's
-    reduction.  Indexed in place: a view per layer would cost two atomic reference counts."""
+    (fastmath lets it reorder the sum); eight at once hide the latency of each sum's
+    reduction (measured: 0.50 us per 4x30 network against 0.56 us with four).  Indexed
+    in place: a view per layer would cost two atomic reference counts."""
     j = 0
-    while j + 4 <= n_out:
+    while j + 8 <= n_out:
         a0 = b[layer, net, j]
         a1 = b[layer, net, j + 1]
         a2 = b[layer, net, j + 2]
         a3 = b[layer, net, j + 3]
+        a4 = b[layer, net, j + 4]
+        a5 = b[layer, net, j + 5]
+        a6 = b[layer, net, j + 6]
+        a7 = b[layer, net, j + 7]
         for i in range(n_in):
             xi = x[i]
             a0 += W[layer, net, j, i] * xi
             a1 += W[layer, net, j + 1, i] * xi
             a2 += W[layer, net, j + 2, i] * xi
             a3 += W[layer, net, j + 3, i] * xi
+            a4 += W[layer, net, j + 4, i] * xi
+            a5 += W[layer, net, j + 5, i] * xi
+            a6 += W[layer, net, j + 6, i] * xi
+            a7 += W[layer, net, j + 7, i] * xi
         if relu:
-            a0 = max(a0, np.float32(0.0))
-            a1 = max(a1, np.float32(0.0))
-            a2 = max(a2, np.float32(0.0))
-            a3 = max(a3, np.float32(0.0))
+            z = np.float32(0.0)
+            a0 = max(a0, z)
+            a1 = max(a1, z)
+            a2 = max(a2, z)
+            a3 = max(a3, z)
+            a4 = max(a4, z)
+            a5 = max(a5, z)
+            a6 = max(a6, z)
+            a7 = max(a7, z)
         y[j] = a0
         y[j + 1] = a1
         y[j + 2] = a2
         y[j + 3] = a3
-        j += 4
+        y[j + 4] = a4
+        y[j + 5] = a5
+        y[j + 6] = a6
+        y[j + 7] = a7
+        j += 8
     while j < n_out:
         acc = b[layer, net, j]
         for i in range(n_in):
@@ -157,7 +176,7 @@ def _span_free(pts, pts64, lo, hi, low, high, box_lo, box_hi, sph_c, sph_r2):
 
 @njit(cache=True, nogil=True)
 def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, high, box_lo,
-           box_hi, sph_c, sph_r2, max_combos):
+           box_hi, sph_c, sph_r2, max_combos, margin, adaptive, open_):
     """Search the experts' top levels node by node for a clear path into pts (its ends set):
     True if one is found.
 
@@ -168,7 +187,7 @@ def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, 
     ``max_combos`` choices), each segment takes the first expert in ``order`` whose
     segment, completed by the shared levels, is clear.  So it finds a clear mix of
     experts wherever one exists among the choices tried, at K x 2^(top - 1) segment
-    recalls per choice."""
+    recalls per choice.  ``adaptive``: each segment recalled by :func:`_refine`."""
     if top < 2:
         return False  # one expert level: a mix is one expert's candidate, already tried
     m = 1 << depth
@@ -196,9 +215,14 @@ def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, 
             found = False
             for r in range(n_experts):
                 e = order[r]
-                _node_point(W, b, _net_of(n_seg + sgi, e, n_experts, m_e), lo, lo + span,
-                            lo + span // 2, pts, x, h0, h1)
-                _recall_span(W, b, n_experts, m_e, depth, top + 1, lo, lo + span, pts, x, h0, h1)
+                if adaptive:
+                    _refine(W, b, e, n_experts, m_e, depth, top - 1, lo, top, pts, pts64, x,
+                            h0, h1, margin, box_lo, box_hi, sph_c, sph_r2, open_)
+                else:
+                    _node_point(W, b, _net_of(n_seg + sgi, e, n_experts, m_e), lo, lo + span,
+                                lo + span // 2, pts, x, h0, h1)
+                    _recall_span(W, b, n_experts, m_e, depth, top + 1, lo, lo + span, pts, x,
+                                 h0, h1)
                 if _span_free(pts, pts64, lo, lo + span, low, high, box_lo, box_hi, sph_c,
                               sph_r2):
                     found = True
@@ -212,9 +236,10 @@ def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, 
 
 
 @njit(cache=True, nogil=True)
-def _segments_hit(v, first, last, step, box_lo, box_hi, sph_c, sph_r2):
+def _segments_hit(v, first, last, step, box_lo, box_hi, sph_c, sph_r2, margin=0.0):
     """Does any segment v[k] -> v[k + step], k = first, first + step, ... < last (float64),
-    meet an obstacle?  Exact slab / closest-point tests.
+    meet an obstacle (grown by ``margin`` on every side, as :meth:`Env.inflated` grows
+    them; 0: the obstacles themselves)?  Exact slab / closest-point tests.
 
     One call tests a whole chain: measured here, a call per segment cost about 0.1 us
     each (6 us for a 65-point path among 3 boxes, against 0.8 us in one call).  A box
@@ -230,7 +255,7 @@ def _segments_hit(v, first, last, step, box_lo, box_hi, sph_c, sph_r2):
                 lo = min(v[k, i], v[e, i])
                 hi = max(v[k, i], v[e, i])
                 eps = 1e-9 * (1.0 + abs(lo) + abs(hi))
-                if box_hi[o, i] < lo - eps or box_lo[o, i] > hi + eps:
+                if box_hi[o, i] + margin < lo - eps or box_lo[o, i] - margin > hi + eps:
                     apart = True
                     break
             if apart:
@@ -241,8 +266,8 @@ def _segments_hit(v, first, last, step, box_lo, box_hi, sph_c, sph_r2):
             for i in range(dim):
                 pi = v[k, i]
                 d = v[e, i] - pi
-                lo = box_lo[o, i]
-                hi = box_hi[o, i]
+                lo = box_lo[o, i] - margin
+                hi = box_hi[o, i] + margin
                 if d == 0.0:
                     if pi < lo or pi > hi:
                         hit = False
@@ -275,7 +300,8 @@ def _segments_hit(v, first, last, step, box_lo, box_hi, sph_c, sph_r2):
                 s = 0.0
                 for i in range(dim):
                     s += (v[k, i] + t * (v[e, i] - v[k, i]) - sph_c[o, i]) ** 2
-                if s <= sph_r2[o]:
+                r2 = sph_r2[o] if margin == 0.0 else (np.sqrt(sph_r2[o]) + margin) ** 2
+                if s <= r2:
                     return True
     return False
 
@@ -314,8 +340,110 @@ def _coarse_length(pts, stride):
 
 
 @njit(cache=True, nogil=True)
+def _refine(W, b, expert, n_experts, m_e, depth, known, lo, level0, pts, pts64, x, h0, h1,
+            margin, box_lo, box_hi, sph_c, sph_r2, open_):
+    """Complete the span of pts that a node of level ``level0`` splits, from pts[lo] to
+    pts[lo + 2^(depth - level0 + 1)] (its ends set; the levels up to ``known`` already
+    recalled), coarse to fine with ``expert``'s networks, running a node's network only
+    where its span's chord meets an obstacle grown by ``margin`` (the environment's
+    inflation: the clearance the training paths keep).  A span whose chord keeps that
+    clearance is straightened, its inner points placed evenly on the chord, and nothing
+    below it is recalled.
+
+    Every point it recalls is the one the full hierarchy recalls (a node's inputs are its
+    span's ends, which are the same), so where the full span is clear this one is too,
+    and no longer; the caller checks the result exactly."""
+    dim = pts.shape[1]
+    m = 1 << depth
+    span = m >> (level0 - 1)
+    hi = lo + span
+    for v in range(lo, hi + 1):
+        open_[v] = False
+    open_[lo] = True
+    for c in range(dim):
+        pts64[lo, c] = pts[lo, c]
+        pts64[hi, c] = pts[hi, c]
+    for level in range(level0, depth + 1):
+        n = 1 << (level - 1)
+        step = m // n
+        half = step // 2
+        for i in range(lo // step, hi // step):
+            ia = i * step
+            if not open_[ia]:
+                continue
+            ib = ia + step
+            if not _segments_hit(pts64, ia, ib, step, box_lo, box_hi, sph_c, sph_r2, margin):
+                for v in range(ia + 1, ib):
+                    f = (v - ia) / step
+                    for c in range(dim):
+                        pts[v, c] = pts64[ia, c] + f * (pts64[ib, c] - pts64[ia, c])
+                open_[ia] = False
+                continue
+            t = ia + half
+            if level > known:
+                _node_point(W, b, _net_of(n + i, expert, n_experts, m_e), ia, ib, t, pts, x,
+                            h0, h1)
+            for c in range(dim):
+                pts64[t, c] = pts[t, c]
+            open_[t] = True
+
+
+@njit(cache=True, nogil=True)
+def _refined_free(pts, pts64, open_, margin, low, high, box_lo, box_hi, sph_c, sph_r2):
+    """Is a path that :func:`_refine` completed clear (exactly, the real obstacles)?
+
+    Its segments are of two kinds: those between points of the last level it recalled
+    (``open_`` marks their first points), tested here; and those inside a straightened
+    span, whose points lie on a chord that clears every obstacle by ``margin``, up to
+    the float32 rounding of the points (a relative 6e-8): where the margin is far wider
+    than that rounding (1e-5 of the bounds' scale), they are clear without a test;
+    otherwise every segment is tested."""
+    m1, dim = pts.shape
+    scale = 1.0
+    for c in range(dim):
+        scale = max(scale, abs(low[c]), abs(high[c]))
+    every = not (margin > 1e-5 * scale)
+    for v in range(m1):
+        for c in range(dim):
+            if pts[v, c] < low[c] or pts[v, c] > high[c]:
+                return False
+    for v in range(m1 - 1):
+        if every or open_[v]:
+            for c in range(dim):
+                pts64[v, c] = pts[v, c]
+                pts64[v + 1, c] = pts[v + 1, c]
+            if _segments_hit(pts64, v, v + 1, 1, box_lo, box_hi, sph_c, sph_r2):
+                return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _scratch(W, GW, n_experts, m1, dim):
+    """:func:`_answer`'s scratch arrays for paths of m1 points: the two hidden buffers, the
+    network input, the float64 copy of a candidate, the open spans, the experts' sort
+    keys and their order."""
+    width = max(W.shape[2], GW.shape[2])
+    return (np.empty(width, dtype=np.float32), np.empty(width, dtype=np.float32),
+            np.empty(2 * dim, dtype=np.float32), np.empty((m1, dim)),
+            np.empty(m1, dtype=np.bool_), np.empty(n_experts), np.empty(n_experts, dtype=np.int64))
+
+
+@njit(cache=True, nogil=True)
+def _order(keys, order):
+    """order = the indices of keys ascending, ties by index (a stable insertion sort: K is
+    a handful; np.argsort would allocate per query)."""
+    n = keys.shape[0]
+    for i in range(n):
+        j = i
+        while j > 0 and keys[order[j - 1]] > keys[i]:
+            order[j] = order[j - 1]
+            j -= 1
+        order[j] = i
+
+
+@njit(cache=True, nogil=True)
 def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
-            box_hi, sph_c, sph_r2, cand, out):
+            box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work):
     """Answer one query into out (m, dim); returns (chosen expert, verified).
 
     The experts are tried in the order of the gate's scores (the expert it expects
@@ -324,13 +452,19 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     and checked exactly against the obstacles, and the first collision-free one is
     the answer, so the usual query completes one candidate, not K.  If none is, a clear
     mix of the experts' top levels is searched for (:func:`_mixed`; expert -1); failing
-    that, the shortest candidate is returned, unverified."""
+    that, the shortest candidate is returned, unverified.
+
+    ``adaptive``: each candidate is first completed by :func:`_refine` (networks only
+    where a chord needs them; ``margin`` the clearance a straightened span keeps), and
+    the full hierarchy of every expert is tried after that only if none of those is
+    clear, so what it answers without ``adaptive`` it answers with it (shorter, from
+    fewer networks), and an unanswered query gets the same answer either way.
+
+    ``work``: the scratch arrays of :func:`_scratch`, reused query after query (each
+    array allocated per query cost about 0.05 us)."""
+    h0, h1, x, pts64, open_, keys, order = work
     dim = start.shape[0]
     m = 1 << depth
-    width = max(W.shape[2], GW.shape[2])
-    h0 = np.empty(width, dtype=np.float32)
-    h1 = np.empty(width, dtype=np.float32)
-    x = np.empty(2 * dim, dtype=np.float32)
     top = 0
     while (1 << (top + 1)) - 1 <= m_e and top < depth:
         top += 1
@@ -344,18 +478,32 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
             x[c] = start[c]
             x[dim + c] = goal[c]
         scores = _net(0, x, GW, Gb, 2 * dim, n_experts, h0, h1)
-        neg = np.empty(n_experts)
         for e in range(n_experts):
-            neg[e] = -scores[e]
-        order = np.argsort(neg)
+            keys[e] = -scores[e]
         top = 0  # every level is computed when the candidate's turn comes
+    elif n_experts == 1:
+        keys[0] = 0.0
+        top = 0
     else:
-        coarse = np.empty(n_experts)
         for e in range(n_experts):
             _recall_levels(W, b, e, n_experts, m_e, depth, 1, top, cand[e], x, h0, h1)
-            coarse[e] = _coarse_length(cand[e], m >> top)
-        order = np.argsort(coarse)
-    pts64 = np.empty((m + 1, dim))
+            keys[e] = _coarse_length(cand[e], m >> top)
+    _order(keys, order)
+    if adaptive:
+        for r in range(n_experts):
+            e = order[r]
+            _refine(W, b, e, n_experts, m_e, depth, top, 0, 1, cand[e], pts64, x, h0, h1,
+                    margin, box_lo, box_hi, sph_c, sph_r2, open_)
+            if _refined_free(cand[e], pts64, open_, margin, low, high, box_lo, box_hi, sph_c,
+                             sph_r2):
+                out[:, :] = cand[e]
+                return e, True
+        out[0, :] = cand[0, 0]
+        out[m, :] = cand[0, m]
+        if _mixed(W, b, order, n_experts, m_e, depth, levels, out, pts64, x, h0, h1, low, high,
+                  box_lo, box_hi, sph_c, sph_r2, MAX_MIXES, margin, True, open_):
+            return -1, True
+        top = 0  # straightened spans overwrote recalled points: the full pass redoes them
     best = order[0]
     best_len = np.inf
     for r in range(n_experts):
@@ -372,8 +520,9 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
             best, best_len = e, length
     out[0, :] = cand[0, 0]
     out[m, :] = cand[0, m]
-    if _mixed(W, b, order, n_experts, m_e, depth, levels, out, pts64, x, h0, h1, low, high,
-              box_lo, box_hi, sph_c, sph_r2, MAX_MIXES):
+    if not adaptive and _mixed(W, b, order, n_experts, m_e, depth, levels, out, pts64, x, h0,
+                               h1, low, high, box_lo, box_hi, sph_c, sph_r2, MAX_MIXES, margin,
+                               False, open_):
         return -1, True
     out[:, :] = cand[best]
     return best, False
@@ -381,26 +530,31 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
 
 @njit(cache=True, nogil=True)
 def _plan_one(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends, low, high, box_lo, box_hi,
-              sph_c, sph_r2, out):
+              sph_c, sph_r2, margin, adaptive, out):
     """One query, ``ends`` (2, dim) its start and goal: :func:`_answer` (few arguments, as
     each array costs the call's dispatch about 0.12 us)."""
     cand = np.empty((n_experts, out.shape[0], out.shape[1]), dtype=np.float32)
     return _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low, high,
-                   box_lo, box_hi, sph_c, sph_r2, cand, out)
+                   box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out,
+                   _scratch(W, GW, n_experts, out.shape[0], out.shape[1]))
 
 
 @njit(cache=True, parallel=True)
 def _plan_many(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, low, high, box_lo,
-               box_hi, sph_c, sph_r2, out, chosen, verified):
+               box_hi, sph_c, sph_r2, margin, adaptive, out, chosen, verified):
     n = starts.shape[0]
     m = out.shape[1]
     dim = starts.shape[1]
-    for i in prange(n):
+    n_blocks = (n + PLAN_BLOCK - 1) // PLAN_BLOCK
+    for blk in prange(n_blocks):
         cand = np.empty((n_experts, m, dim), dtype=np.float32)
-        e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i],
-                        low, high, box_lo, box_hi, sph_c, sph_r2, cand, out[i])
-        chosen[i] = e
-        verified[i] = ok
+        work = _scratch(W, GW, n_experts, m, dim)
+        for i in range(blk * PLAN_BLOCK, min(n, (blk + 1) * PLAN_BLOCK)):
+            e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i],
+                            low, high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand,
+                            out[i], work)
+            chosen[i] = e
+            verified[i] = ok
 
 
 @njit(cache=True, parallel=True)

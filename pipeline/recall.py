@@ -89,6 +89,8 @@ class Model:
 
         self.env = env_from_json(self.env_json) if self.env_json else None
         self.obstacles = Obstacles(self.env) if self.env is not None else _bounds_only(self)
+        # the clearance a straightened span keeps (adaptive recall): the training paths'
+        self.margin = float(self.env.inflation) if self.env is not None else 0.0
 
     def _fold_norm(self):
         """All layers in raw coordinates: the normalisation folded into the first and last.
@@ -216,15 +218,24 @@ class Model:
         return mats
 
     # -- verified answers: compiled, one query or many ---------------------
-    def plan(self, starts, goals):
+    def plan(self, starts, goals, adaptive: bool = True):
         """Verified recall of many queries: (paths (n, 2^d + 1, dim), verified (n,), expert (n,)).
 
-        Each path is the shortest of the experts' candidates that is exactly
-        collision-free against the real obstacles (``verified`` True); where no
+        Each path is the first of the experts' candidates (in the gate's order) that is
+        exactly collision-free against the real obstacles (``verified`` True); where no
         candidate is, the shortest candidate, with ``verified`` False (repair it).
-        The one-query kernel, over the queries in parallel (numba threads): measured
-        here, 1.1 to 1.6 times the throughput of BLAS over the gate's groups of queries,
-        which this replaced.
+
+        ``adaptive`` (the default) recalls each candidate coarse to fine and runs a
+        node's network only where its span's straight chord comes nearer an obstacle
+        than the environment's inflation: a span whose chord keeps that clearance is
+        straightened (its points evenly on the chord).  Every point it recalls is the
+        full hierarchy's, so it answers every query the full hierarchy answers, with a
+        path no longer, from fewer networks.  ``adaptive=False``: the paper's full
+        hierarchy, all 2^d - 1 networks of each candidate.
+
+        The one-query kernel, over blocks of queries in parallel (numba threads):
+        measured here, 1.1 to 1.6 times the throughput of BLAS over the gate's groups of
+        queries, which this replaced.
         """
         from .fastpath import _plan_many
 
@@ -235,24 +246,30 @@ class Model:
         verified = np.empty(n, dtype=np.bool_)
         if n:
             _plan_many(*self._nets, *self._gate, self._use_gate, self.experts,
-                       self.m_e, self.depth, s, g, *self.obstacles.args(), out, chosen, verified)
+                       self.m_e, self.depth, s, g, *self.obstacles.args(), self.margin,
+                       bool(adaptive), out, chosen, verified)
         return out, verified, chosen
 
-    def _one_args(self):
+    def _one_args(self, adaptive: bool):
         """Per thread, :func:`fastpath._plan_one`'s whole argument tuple with its scratch
         arrays, built once: the call then costs the compiled kernel and its dispatch, not
         the Python around it (measured: the wrapper took 10 of a 40 us recall)."""
-        args = getattr(self._tls, "args", None)
+        cache = getattr(self._tls, "args", None)
+        if cache is None:
+            cache = self._tls.args = {}
+        args = cache.get(adaptive)
         if args is None:
             args = (*self._nets, *self._gate, self._use_gate, self.experts, self.m_e, self.depth,
                     np.empty((2, self.dim), dtype=np.float32), *self.obstacles.args(),
+                    self.margin, adaptive,
                     np.empty((2**self.depth + 1, self.dim), dtype=np.float32))
-            self._tls.args = args
+            cache[adaptive] = args
         return args
 
-    def plan_one(self, start, goal):
-        """One verified query: (path (2^d + 1, dim), verified), in one compiled call."""
-        args = self._one_args()
+    def plan_one(self, start, goal, adaptive: bool = True):
+        """One verified query: (path (2^d + 1, dim), verified), in one compiled call
+        (``adaptive``: as in :meth:`plan`)."""
+        args = self._one_args(bool(adaptive))
         ends = args[8]
         ends[0] = start
         ends[1] = goal
@@ -271,9 +288,9 @@ class Model:
         return self.plan_one(start, goal)[0]
 
     # -- checked entry point for users -----------------------------------
-    def recall_checked(self, start, goal):
+    def recall_checked(self, start, goal, adaptive: bool = True):
         """(path, verified) for one query, after checking the endpoints against bounds and
-        obstacles (:meth:`plan_one`)."""
+        obstacles (:meth:`plan_one`; ``adaptive`` as in :meth:`plan`)."""
         s = np.asarray(start, dtype=float)
         g = np.asarray(goal, dtype=float)
         for name, p in (("start", s), ("goal", g)):
@@ -289,7 +306,7 @@ class Model:
                 if not self.env.free(p[None], inflated=False)[0]:
                     raise InputError(f"--{name} {p.tolist()} lies inside an obstacle of "
                                      f"environment '{self.env.name}'")
-        path, ok = self.plan_one(s, g)
+        path, ok = self.plan_one(s, g, adaptive)
         return path.astype(float), ok
 
 

@@ -149,6 +149,15 @@ def test_run_all_end_to_end(request, fixture, tmp_path):
     assert proc.returncode == (0 if answer["verified"] else 1)  # scripts can gate on it
     path = answer["path"]
     assert len(path) == 5 and len(path[0]) == len(env["start_region"]["low"])
+    # adaptive by default; --full-depth runs every network (the paper's recall)
+    from pipeline.recall import load_model
+
+    model = load_model(ws.file(paths.MODEL_DIR))
+    pts = [[float(v) for v in t.split(",")] for t in (s, g)]
+    for flags, adaptive in (((), True), (("--full-depth",), False)):
+        answer = json.loads(ws.cli("recall", "--start", s, "--goal", g, "--json", *flags).stdout)
+        expect, ok = model.recall_checked(*pts, adaptive=adaptive)
+        assert answer["verified"] == ok and np.allclose(answer["path"], expect, atol=1e-6)
 
 
 def test_training_is_reproducible_through_the_cli(finished, tmp_path):

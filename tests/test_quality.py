@@ -198,7 +198,8 @@ def test_four_dimensions_end_to_end(workspace):
 
 def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     """The compiled kernel (packed, padded layers) recalls what the BLAS path recalls for the
-    expert it chose, and the batched and one-query entry points give the same answers."""
+    expert it chose, and the batched and one-query entry points give the same answers;
+    the adaptive recall (the default) answers every query the full hierarchy answers."""
     from pipeline.recall import load_model
     from pipeline.sampling import sample_endpoints
 
@@ -207,14 +208,15 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     model = load_model(ws2d.file(paths.MODEL_DIR))
     assert model._use_gate
     s, g, _ = sample_endpoints(model.env, 400, 3, 10)
-    out, verified, chosen = model.plan(s, g)
+    out, verified, chosen = model.plan(s, g, adaptive=False)
     cand = model.candidates(s, g)  # (n, K, m, dim), numpy matmuls: an independent forward pass
     one = chosen >= 0  # -1: a mix of the experts' top levels (checked below)
     assert np.allclose(out[one], cand[np.arange(len(s)), chosen][one], atol=1e-4)
     assert len(set(chosen.tolist())) > 1  # the check exercises more than one expert's nets
     for i in range(0, 400, 7):
-        p, ok = model.plan_one(s[i], g[i])
+        p, ok = model.plan_one(s[i], g[i], adaptive=False)
         assert ok == verified[i] and np.allclose(p, out[i], atol=1e-5)
+    _check_adaptive(model, s, g, out, verified, chosen)
     assert np.array_equal(verified, ~collides(out.astype(float), model.env))
     free = ~collides(cand.reshape(-1, *cand.shape[2:]).astype(float), model.env).reshape(cand.shape[:2])
     # a verified answer is a clear candidate or a clear mix where no candidate is clear;
@@ -223,6 +225,66 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     assert not free[~verified].any() and verified[~one].all() and not free[~one].any()
     for i in np.flatnonzero(~one):
         assert _points_are_recalls(model, out[i])
+
+
+def _check_adaptive(model, s, g, full, full_ok, full_chosen):
+    """The adaptive recall against the full hierarchy's answers (full, full_ok, full_chosen)
+    and an independent walk of its spans (numpy networks, the reference segment test)."""
+    from pipeline.geometry import segments_collide
+
+    out, verified, chosen = model.plan(s, g)
+    assert np.array_equal(verified, ~collides(out.astype(float), model.env))
+    assert verified[full_ok].all()  # every query the full hierarchy answers
+    # an unanswered query gets the full hierarchy's answer
+    assert np.array_equal(out[~verified], full[~verified])
+    assert np.array_equal(chosen[~verified], full_chosen[~verified])
+    for i in range(0, len(s), 7):
+        p, ok = model.plan_one(s[i], g[i])
+        assert ok == verified[i] and np.array_equal(p, out[i])
+    layers = model._fold_norm()
+    grown = model.env.inflated()
+    m = 2**model.depth
+    runs = []
+    for q in np.flatnonzero(verified & (chosen >= 0)):
+        path, e = out[q].astype(np.float64), int(chosen[q])
+        spans, n_run = [(0, m, 1)], 0
+        while spans:
+            ia, ib, node = spans.pop()
+            clear = not segments_collide(path[ia][None], path[ib][None], grown)[0]
+            if clear:  # straightened: the inner points evenly on the chord, no network below
+                f = (np.arange(ia, ib + 1) - ia) / (ib - ia)
+                line = path[ia] + f[:, None] * (path[ib] - path[ia])
+                assert np.allclose(path[ia:ib + 1], line, atol=1e-5)
+                continue
+            if ib - ia == 1:
+                continue
+            n_run += 1  # the node's network ran: its point is that network's recall
+            net = e * model.m_e + node - 1 if node <= model.m_e else \
+                model.experts * model.m_e + node - 1 - model.m_e
+            x = np.r_[out[q, ia], out[q, ib]].astype(np.float32)
+            h = x
+            for li, (w, b) in enumerate(layers):
+                h = h @ w[net] + b[net]
+                h = np.maximum(h, 0) if li < len(layers) - 1 else h
+            t = (ia + ib) // 2
+            assert np.allclose(out[q, t], 0.5 * (x[:model.dim] + x[model.dim:]) + h, atol=1e-4)
+            spans += [(ia, t, 2 * node), (t, ib, 2 * node + 1)]
+        runs.append(n_run)
+        if full_ok[q] and full_chosen[q] == e:  # the same points where it ran, chords elsewhere
+            assert _length(out[q]) <= _length(full[q]) + 1e-5
+    # the networks run only where a chord needs them: fewer than the full hierarchy's
+    assert len(runs) > 100 and np.mean(runs) < (m - 1) - 0.5, np.mean(runs)
+    # a query whose chord keeps the clearance is answered by no network at all: the line
+    a = s[0].astype(np.float32)
+    b = (a + np.float32(0.01)).astype(np.float32)
+    assert not segments_collide(a[None].astype(float), b[None].astype(float), grown)[0]
+    line, ok = model.plan_one(a, b)
+    f = np.linspace(0.0, 1.0, m + 1)[:, None]
+    assert ok and np.allclose(line, a + f * (b - a), atol=1e-6)
+
+
+def _length(path):
+    return float(np.linalg.norm(np.diff(path.astype(np.float64), axis=0), axis=1).sum())
 
 
 def _points_are_recalls(model, path, atol=1e-4):
