@@ -277,15 +277,16 @@ class Model:
         return args[-1].copy(), ok
 
     def recall(self, starts, goals, chunk: int = 1024, threads: int | None = None) -> np.ndarray:
-        """(n, dim) -> (n, 2^d + 1, dim): the network's answer, no planner involved
-        (with K = 1 the one hierarchy's path; otherwise :meth:`plan`'s choice)."""
+        """(n, dim) -> (n, 2^d + 1, dim): the networks' answer, every point recalled, no
+        planner involved (with K = 1 the one hierarchy's path; otherwise the choice of
+        :meth:`plan` with ``adaptive=False``)."""
         if self.experts == 1:
             return self.candidates(starts, goals, chunk, threads)[:, 0]
-        return self.plan(starts, goals)[0]
+        return self.plan(starts, goals, adaptive=False)[0]
 
     def recall_one(self, start, goal) -> np.ndarray:
-        """One path, (2^d + 1, dim): :meth:`plan_one`'s answer."""
-        return self.plan_one(start, goal)[0]
+        """One path, (2^d + 1, dim): :meth:`recall` for one query."""
+        return self.plan_one(start, goal, adaptive=False)[0]
 
     # -- checked entry point for users -----------------------------------
     def recall_checked(self, start, goal, adaptive: bool = True):
