@@ -6,7 +6,8 @@ DIR holds workspaces that ran the whole pipeline (``python bench/suite.py --keep
 each with ``models/lmln`` and ``reports/evaluate.parquet``, whose recalled paths give the
 queries (their first and last points: the evaluation's own queries).  One row per
 workspace: collision-free rates of both recalls (and the queries only one answers), the
-networks the adaptive recall runs per answer (median), the median length ratio of the two
+hierarchy networks the returned candidate ran (median over the answers of one expert; the
+gate and the candidates tried before it are not counted), the median length ratio of the two
 answers where both chose the same expert, one-query time (median of per-query best of 5)
 and batched throughput (best of 5 batches of 40 x the queries), each measured for both
 recalls in the same run.  Run it on a quiet machine.
@@ -36,7 +37,8 @@ def queries(ws: Path, dim: int):
 
 def networks_run(model, path) -> int:
     """The nodes whose span's chord meets an obstacle grown by the margin, below spans
-    that did too: the networks the adaptive recall ran for this answer."""
+    that did too: the hierarchy networks the adaptive recall ran for this answer's
+    candidate (an answer of the full-hierarchy fallback is counted as if adaptive)."""
     ob, m = model.obstacles, 2**model.depth
     p = path.astype(np.float64)
     n, open_ = 0, [0]
@@ -86,7 +88,7 @@ def main(argv):
                                if (p / "models/lmln/card.json").is_file()
                                and (p / "reports/evaluate.parquet").is_file())
     print("| layout | depth | queries | full: collision-free | adaptive | only full / only adaptive "
-          "| networks run (median) | length adaptive / full | one query us, full / adaptive "
+          "| networks of the answer (median) | length adaptive / full | one query us, full / adaptive "
           "| batch paths/s, full / adaptive |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for name in names:

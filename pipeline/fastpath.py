@@ -389,26 +389,33 @@ def _refine(W, b, expert, n_experts, m_e, depth, known, lo, level0, pts, pts64, 
 
 
 @njit(cache=True, nogil=True)
-def _refined_free(pts, pts64, open_, margin, low, high, box_lo, box_hi, sph_c, sph_r2):
+def _straightens(margin, low, high):
+    """May recall straighten spans (:func:`_refine`)?  Only where the clearance ``margin``
+    dwarfs the float32 rounding of a straightened span's points (a relative 6e-8): 1e-5
+    of the bounds' scale.  Without it a chord that only just misses an obstacle could
+    have a rounded point inside it, and a network's point beside it would be lost."""
+    scale = 1.0
+    for c in range(low.shape[0]):
+        scale = max(scale, abs(low[c]), abs(high[c]))
+    return margin > 1e-5 * scale
+
+
+@njit(cache=True, nogil=True)
+def _refined_free(pts, pts64, open_, low, high, box_lo, box_hi, sph_c, sph_r2):
     """Is a path that :func:`_refine` completed clear (exactly, the real obstacles)?
 
     Its segments are of two kinds: those between points of the last level it recalled
     (``open_`` marks their first points), tested here; and those inside a straightened
-    span, whose points lie on a chord that clears every obstacle by ``margin``, up to
-    the float32 rounding of the points (a relative 6e-8): where the margin is far wider
-    than that rounding (1e-5 of the bounds' scale), they are clear without a test;
-    otherwise every segment is tested."""
+    span, whose points lie on a chord that clears every obstacle by the margin, up to
+    the float32 rounding of the points, far narrower (:func:`_straightens`): clear
+    without a test."""
     m1, dim = pts.shape
-    scale = 1.0
-    for c in range(dim):
-        scale = max(scale, abs(low[c]), abs(high[c]))
-    every = not (margin > 1e-5 * scale)
     for v in range(m1):
         for c in range(dim):
             if pts[v, c] < low[c] or pts[v, c] > high[c]:
                 return False
     for v in range(m1 - 1):
-        if every or open_[v]:
+        if open_[v]:
             for c in range(dim):
                 pts64[v, c] = pts[v, c]
                 pts64[v + 1, c] = pts[v + 1, c]
@@ -431,7 +438,8 @@ def _scratch(W, GW, n_experts, m1, dim):
 @njit(cache=True, nogil=True)
 def _order(keys, order):
     """order = the indices of keys ascending, ties by index (a stable insertion sort: K is
-    a handful; np.argsort would allocate per query)."""
+    at most 16; np.argsort would allocate per query, and from 16 keys its quicksort no
+    longer keeps ties in index order)."""
     n = keys.shape[0]
     for i in range(n):
         j = i
@@ -454,11 +462,13 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     mix of the experts' top levels is searched for (:func:`_mixed`; expert -1); failing
     that, the shortest candidate is returned, unverified.
 
-    ``adaptive``: each candidate is first completed by :func:`_refine` (networks only
-    where a chord needs them; ``margin`` the clearance a straightened span keeps), and
-    the full hierarchy of every expert is tried after that only if none of those is
-    clear, so what it answers without ``adaptive`` it answers with it (shorter, from
-    fewer networks), and an unanswered query gets the same answer either way.
+    ``adaptive`` (where :func:`_straightens` allows it): each candidate is first
+    completed by :func:`_refine` (networks only where a chord needs them; ``margin``
+    the clearance a straightened span keeps), the mix is searched with such segments,
+    and the full hierarchy of every expert is tried after that only if nothing was
+    clear, so what it answers without ``adaptive`` it answers with it (with a path no
+    longer than the same expert's full one), and an unanswered query gets the same
+    answer either way (after the adaptive tries: it costs more).
 
     ``work``: the scratch arrays of :func:`_scratch`, reused query after query (each
     array allocated per query cost about 0.05 us)."""
@@ -479,7 +489,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
             x[dim + c] = goal[c]
         scores = _net(0, x, GW, Gb, 2 * dim, n_experts, h0, h1)
         for e in range(n_experts):
-            keys[e] = -scores[e]
+            keys[e] = -scores[e] if scores[e] == scores[e] else np.inf  # a NaN score: last
         top = 0  # every level is computed when the candidate's turn comes
     elif n_experts == 1:
         keys[0] = 0.0
@@ -487,21 +497,23 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     else:
         for e in range(n_experts):
             _recall_levels(W, b, e, n_experts, m_e, depth, 1, top, cand[e], x, h0, h1)
-            keys[e] = _coarse_length(cand[e], m >> top)
+            length = _coarse_length(cand[e], m >> top)
+            keys[e] = length if length == length else np.inf
     _order(keys, order)
+    adaptive = adaptive and _straightens(margin, low, high)
     if adaptive:
         for r in range(n_experts):
             e = order[r]
             _refine(W, b, e, n_experts, m_e, depth, top, 0, 1, cand[e], pts64, x, h0, h1,
                     margin, box_lo, box_hi, sph_c, sph_r2, open_)
-            if _refined_free(cand[e], pts64, open_, margin, low, high, box_lo, box_hi, sph_c,
-                             sph_r2):
+            if _refined_free(cand[e], pts64, open_, low, high, box_lo, box_hi, sph_c, sph_r2):
                 out[:, :] = cand[e]
                 return e, True
         out[0, :] = cand[0, 0]
         out[m, :] = cand[0, m]
-        if _mixed(W, b, order, n_experts, m_e, depth, levels, out, pts64, x, h0, h1, low, high,
-                  box_lo, box_hi, sph_c, sph_r2, MAX_MIXES, margin, True, open_):
+        if n_experts > 1 and _mixed(W, b, order, n_experts, m_e, depth, levels, out, pts64, x,
+                                    h0, h1, low, high, box_lo, box_hi, sph_c, sph_r2, MAX_MIXES,
+                                    margin, True, open_):
             return -1, True
         top = 0  # straightened spans overwrote recalled points: the full pass redoes them
     best = order[0]
@@ -520,9 +532,10 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
             best, best_len = e, length
     out[0, :] = cand[0, 0]
     out[m, :] = cand[0, m]
-    if not adaptive and _mixed(W, b, order, n_experts, m_e, depth, levels, out, pts64, x, h0,
-                               h1, low, high, box_lo, box_hi, sph_c, sph_r2, MAX_MIXES, margin,
-                               False, open_):
+    if not adaptive and n_experts > 1 and _mixed(W, b, order, n_experts, m_e, depth, levels,
+                                                 out, pts64, x, h0, h1, low, high, box_lo,
+                                                 box_hi, sph_c, sph_r2, MAX_MIXES, margin,
+                                                 False, open_):
         return -1, True
     out[:, :] = cand[best]
     return best, False

@@ -230,8 +230,10 @@ class Model:
         than the environment's inflation: a span whose chord keeps that clearance is
         straightened (its points evenly on the chord).  Every point it recalls is the
         full hierarchy's, so it answers every query the full hierarchy answers, with a
-        path no longer, from fewer networks.  ``adaptive=False``: the paper's full
-        hierarchy, all 2^d - 1 networks of each candidate.
+        path no longer than the same expert's full one.  Where the inflation is 0 (or
+        below 1e-5 of the bounds' scale) there is no clearance to keep and every network
+        runs.  ``adaptive=False``: the paper's full hierarchy, all 2^d - 1 networks of
+        each candidate.
 
         The one-query kernel, over blocks of queries in parallel (numba threads):
         measured here, 1.1 to 1.6 times the throughput of BLAS over the gate's groups of

@@ -152,11 +152,17 @@ def test_run_all_end_to_end(request, fixture, tmp_path):
     # adaptive by default; --full-depth runs every network (the paper's recall)
     from pipeline.recall import load_model
 
+    from pipeline.sampling import sample_endpoints
+
     model = load_model(ws.file(paths.MODEL_DIR))
-    pts = [[float(v) for v in t.split(",")] for t in (s, g)]
-    for flags, adaptive in (((), True), (("--full-depth",), False)):
+    ss, gg, _ = sample_endpoints(model.env, 50, 3, 10)
+    answers = [[model.recall_checked(a, b, adaptive=ad) for ad in (True, False)]
+               for a, b in zip(ss, gg)]
+    i = next(i for i, (ad, full) in enumerate(answers)  # a query where the two differ
+             if not np.allclose(ad[0], full[0], atol=1e-3))
+    s, g = (",".join(repr(float(v)) for v in p) for p in (ss[i], gg[i]))
+    for flags, (expect, ok) in zip(((), ("--full-depth",)), answers[i]):
         answer = json.loads(ws.cli("recall", "--start", s, "--goal", g, "--json", *flags).stdout)
-        expect, ok = model.recall_checked(*pts, adaptive=adaptive)
         assert answer["verified"] == ok and np.allclose(answer["path"], expect, atol=1e-6)
 
 

@@ -216,7 +216,14 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     for i in range(0, 400, 7):
         p, ok = model.plan_one(s[i], g[i], adaptive=False)
         assert ok == verified[i] and np.allclose(p, out[i], atol=1e-5)
-    _check_adaptive(model, s, g, out, verified, chosen)
+    unanswered = _check_adaptive(model, s, g, out, verified, chosen)
+    # without a gate (experts ordered by their top levels' lengths, recalled before the rest)
+    bare = Model(model.depth, model.dim, model.low, model.high, model.layers, card=model.card,
+                 env_json=model.env_json, experts=model.experts,
+                 expert_nodes=model.expert_nodes, out_scale=model.out_scale)
+    assert not bare._use_gate
+    unanswered += _check_adaptive(bare, s, g, *bare.plan(s, g, adaptive=False))
+    assert unanswered > 0  # the fallback to the full hierarchy's answer was exercised
     assert np.array_equal(verified, ~collides(out.astype(float), model.env))
     free = ~collides(cand.reshape(-1, *cand.shape[2:]).astype(float), model.env).reshape(cand.shape[:2])
     # a verified answer is a clear candidate or a clear mix where no candidate is clear;
@@ -281,6 +288,7 @@ def _check_adaptive(model, s, g, full, full_ok, full_chosen):
     line, ok = model.plan_one(a, b)
     f = np.linspace(0.0, 1.0, m + 1)[:, None]
     assert ok and np.allclose(line, a + f * (b - a), atol=1e-6)
+    return int((~verified).sum())
 
 
 def _length(path):
@@ -346,6 +354,10 @@ def test_recall_mixes_experts_where_no_one_expert_is_clear(expert_levels):
     out, verified, chosen = model.plan(s, g)
     one, ok = model.plan_one(s[0], g[0])
     assert ok == verified[0] and np.allclose(one, out[0])
+    # inflation 0: no clearance to keep, so recall straightens nothing (adaptive = full)
+    full, full_ok, full_chosen = model.plan(s, g, adaptive=False)
+    assert np.array_equal(full, out) and np.array_equal(full_ok, verified)
+    assert np.array_equal(full_chosen, chosen)
     if expert_levels == 1:
         assert not verified[0] and chosen[0] >= 0
         return
