@@ -222,7 +222,7 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
                  env_json=model.env_json, experts=model.experts,
                  expert_nodes=model.expert_nodes, out_scale=model.out_scale)
     assert not bare._use_gate
-    unanswered += _check_adaptive(bare, s, g, *bare.plan(s, g, adaptive=False))
+    unanswered += _check_adaptive(bare, s, g, *bare.plan(s, g, adaptive=False), saves=False)
     assert unanswered > 0  # the fallback to the full hierarchy's answer was exercised
     assert np.array_equal(verified, ~collides(out.astype(float), model.env))
     free = ~collides(cand.reshape(-1, *cand.shape[2:]).astype(float), model.env).reshape(cand.shape[:2])
@@ -234,9 +234,12 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
         assert _points_are_recalls(model, out[i])
 
 
-def _check_adaptive(model, s, g, full, full_ok, full_chosen):
+def _check_adaptive(model, s, g, full, full_ok, full_chosen, saves=True):
     """The adaptive recall against the full hierarchy's answers (full, full_ok, full_chosen)
-    and an independent walk of its spans (numpy networks, the reference segment test)."""
+    and an independent walk of its spans (numpy networks, the reference segment test).
+    ``saves``: it keeps fewer recalled points than the full hierarchy (not so without a
+    gate where every level is an expert level: those are all recalled first, to order
+    the experts)."""
     from pipeline.geometry import segments_collide
 
     out, verified, chosen = model.plan(s, g)
@@ -280,7 +283,8 @@ def _check_adaptive(model, s, g, full, full_ok, full_chosen):
         if full_ok[q] and full_chosen[q] == e:  # the same points where it ran, chords elsewhere
             assert _length(out[q]) <= _length(full[q]) + 1e-5
     # the networks run only where a chord needs them: fewer than the full hierarchy's
-    assert len(runs) > 100 and np.mean(runs) < (m - 1) - 0.5, np.mean(runs)
+    assert len(runs) > 100
+    assert not saves or np.mean(runs) < (m - 1) - 0.5, np.mean(runs)
     # a query whose chord keeps the clearance is answered by no network at all: the line
     a = s[0].astype(np.float32)
     b = (a + np.float32(0.01)).astype(np.float32)
