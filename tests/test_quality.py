@@ -281,7 +281,7 @@ def _check_adaptive(model, s, g, full, full_ok, full_chosen, saves=True):
             spans += [(ia, t, 2 * node), (t, ib, 2 * node + 1)]
         runs.append(n_run)
         if full_ok[q] and full_chosen[q] == e:  # the same points where it ran, chords elsewhere
-            assert _length(out[q]) <= _length(full[q]) + 1e-5
+            assert path_length(out[q]) <= path_length(full[q]) + 1e-5
     # the networks run only where a chord needs them: fewer than the full hierarchy's
     assert len(runs) > 100
     assert not saves or np.mean(runs) < (m - 1) - 0.5, np.mean(runs)
@@ -293,10 +293,6 @@ def _check_adaptive(model, s, g, full, full_ok, full_chosen, saves=True):
     f = np.linspace(0.0, 1.0, m + 1)[:, None]
     assert ok and np.allclose(line, a + f * (b - a), atol=1e-6)
     return int((~verified).sum())
-
-
-def _length(path):
-    return float(np.linalg.norm(np.diff(path.astype(np.float64), axis=0), axis=1).sum())
 
 
 def _points_are_recalls(model, path, atol=1e-4):
