@@ -67,7 +67,9 @@ def test_adam_is_torchs_fused_adam_and_close_to_the_plain_one():
         ours.step(lr)
     assert torch.equal(flat, fused.detach())  # the same kernel, the same bytes
     assert torch.equal(ours.v, t_fused.state[fused]["exp_avg_sq"])
-    assert not torch.equal(flat, plain.detach())  # (the comparison can fail)
+    assert not torch.equal(flat, start)  # the steps moved every byte-compared parameter
+    # torch's plain (for-each) Adam rounds differently on some CPUs and not on others (equal
+    # bytes on an AVX-512 machine, not on the machine this test was written on): only close
     assert torch.allclose(flat, plain.detach(), atol=1e-6, rtol=1e-5)
     with pytest.raises(ValueError, match="multiple of"):
         Adam(torch.zeros(ADAM_ALIGN + 3), torch.zeros(ADAM_ALIGN + 3), 1e-3)
