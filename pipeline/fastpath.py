@@ -22,20 +22,109 @@ Conventions (shared with :mod:`pipeline.recall`):
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from llvmlite import ir
+from numba import njit, prange, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 
 MAX_MIXES = 64  # choices of experts above the last expert level that _mixed tries (K at 2 levels)
 PLAN_BLOCK = 64  # queries per block of _plan_many: each block allocates its scratch once
+LANES = 8  # floats per vector of _layer (256 bits: AVX2, or two NEON registers)
+RUN = 4  # vectors of outputs that _layer accumulates at once (32 outputs)
+
+
+@intrinsic
+def _layer(typingctx, W, b, layer, net, x, y, relu, n_out, n_in):
+    """y[:n_out] = W[layer, net, :n_in, :n_out]^T x + b[layer, net, :n_out] (ReLU where
+    ``relu``), a layer stored (in, out) as :func:`pack_layers` stores every layer but the
+    last; n_out a multiple of LANES (the padded hidden width).
+
+    Written as LLVM vector code: for each input i, the row W[i, j:j + 32] times x[i] is
+    added into four vectors of accumulators held in registers, so no dot product ends in
+    a horizontal sum (the (out, in) form of :func:`_dense` spends as many instructions on
+    those sums as on the multiply-adds).  numba's own loops could not say this: its
+    vectoriser keeps such accumulators in memory (measured slower, 0.57-1.18 us per
+    network).  Measured on this project's 2-core machine, a 4 x 30 network of 2D inputs
+    over 28 networks in turn: 0.23 us against 0.32 us (0.16 against 0.29 us when one
+    network's weights stay in L1)."""
+    sig = types.void(W, b, layer, net, x, y, relu, n_out, n_in)
+
+    def codegen(context, builder, signature, args):
+        t_w, t_b, t_layer, t_net, t_x, t_y, t_relu, t_out, t_in = signature.args
+        w_v, b_v, layer_v, net_v, x_v, y_v, relu_v, out_v, in_v = args
+        i64 = ir.IntType(64)
+        vec = ir.VectorType(ir.FloatType(), LANES)
+        vptr = vec.as_pointer()
+        zero = ir.Constant(i64, 0)
+        layer_v = context.cast(builder, layer_v, t_layer, types.int64)
+        net_v = context.cast(builder, net_v, t_net, types.int64)
+        out_v = context.cast(builder, out_v, t_out, types.int64)
+        in_v = context.cast(builder, in_v, t_in, types.int64)
+        relu_v = context.cast(builder, relu_v, t_relu, types.boolean)
+        wa = context.make_array(t_w)(context, builder, w_v)
+        ba = context.make_array(t_b)(context, builder, b_v)
+        w_shape = cgutils.unpack_tuple(builder, wa.shape)
+        w_rows = cgutils.get_item_pointer2(context, builder, wa.data, w_shape,
+                                           cgutils.unpack_tuple(builder, wa.strides), t_w.layout,
+                                           [layer_v, net_v, zero, zero])
+        b_row = cgutils.get_item_pointer2(context, builder, ba.data,
+                                          cgutils.unpack_tuple(builder, ba.shape),
+                                          cgutils.unpack_tuple(builder, ba.strides), t_b.layout,
+                                          [layer_v, net_v, zero])
+        x_p = context.make_array(t_x)(context, builder, x_v).data
+        y_p = context.make_array(t_y)(context, builder, y_v).data
+        row_len = w_shape[3]  # floats from one input's row of weights to the next
+        fmuladd = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(vec, [vec, vec, vec]), f"llvm.fmuladd.v{LANES}f32")
+        vzero = ir.Constant(vec, [0.0] * LANES)
+        splat = ir.Constant(ir.VectorType(ir.IntType(32), LANES), [0] * LANES)
+
+        def const(k):
+            return ir.Constant(i64, k)
+
+        def load(p, offset):
+            return builder.load(builder.bitcast(builder.gep(p, [offset]), vptr), align=4)
+
+        def run(j0, n_vec):
+            """Outputs j0 .. j0 + n_vec * LANES."""
+            acc = [cgutils.alloca_once_value(builder, load(b_row, builder.add(j0, const(k * LANES))))
+                   for k in range(n_vec)]  # entry-block slots: LLVM keeps them in registers
+            with cgutils.for_range(builder, in_v) as loop:
+                xi = builder.insert_element(ir.Constant(vec, ir.Undefined),
+                                            builder.load(builder.gep(x_p, [loop.index])),
+                                            ir.Constant(ir.IntType(32), 0))
+                xi = builder.shuffle_vector(xi, ir.Constant(vec, ir.Undefined), splat)
+                row = builder.add(builder.mul(loop.index, row_len), j0)
+                for k in range(n_vec):
+                    w = load(w_rows, builder.add(row, const(k * LANES)))
+                    builder.store(builder.call(fmuladd, [w, xi, builder.load(acc[k])]), acc[k])
+            for k in range(n_vec):
+                v = builder.load(acc[k])
+                v = builder.select(relu_v, builder.select(builder.fcmp_ordered(">", v, vzero),
+                                                          v, vzero), v)
+                dst = builder.gep(y_p, [builder.add(j0, const(k * LANES))])
+                builder.store(v, builder.bitcast(dst, vptr), align=4)
+
+        n_runs = builder.sdiv(out_v, const(RUN * LANES))
+        with cgutils.for_range(builder, n_runs) as loop:
+            run(builder.mul(loop.index, const(RUN * LANES)), RUN)
+        done = builder.mul(n_runs, const(RUN * LANES))
+        with cgutils.for_range(builder, builder.sdiv(builder.sub(out_v, done), const(LANES))) as loop:
+            run(builder.add(done, builder.mul(loop.index, const(LANES))), 1)
+        return context.get_dummy_value()
+
+    return sig, codegen
 
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _dense(W, b, layer, net, x, y, relu, n_out, n_in):
-    """y = W[layer, net, :n_out, :n_in] x + b[layer, net, :n_out] (ReLU where ``relu``): eight
-    outputs per pass over x, each a contiguous dot product that the compiler vectorises
-    (fastmath lets it reorder the sum); eight at once hide the latency of each sum's
-    reduction (measured: 0.50 us per 4x30 network against 0.56 us with four).  Indexed
-    in place: a view per layer would cost two atomic reference counts."""
+    """y = W[layer, net, :n_out, :n_in] x + b[layer, net, :n_out] (ReLU where ``relu``), a layer
+    stored (out, in): the output layer, whose few outputs (a point's coordinates, the
+    gate's scores) would fill a fraction of :func:`_layer`'s vectors.  Eight outputs per
+    pass over x, each a contiguous dot product that the compiler vectorises (fastmath
+    lets it reorder the sum); eight at once hide the latency of each sum's reduction.
+    Indexed in place: a view per layer would cost two atomic reference counts."""
     j = 0
     while j + 8 <= n_out:
         a0 = b[layer, net, j]
@@ -89,17 +178,18 @@ def _net(net, x, W, b, n_in, n_out, h0, h1):
     n_out entries hold the output.
 
     All layers of all networks are one contiguous stack (:func:`pack_layers`): layer l of
-    network ``net`` is ``W[l, net]`` (H, H) stored (out, in), of which the input layer uses
-    the first n_in columns and the output layer the first n_out rows; H is the hidden
-    width padded to a multiple of 8 with zeros.  Measured on this project's 2-core
-    machine: about 0.5 us per 4x30 network, against 2.6 us when the layers were a tuple
-    indexed at run time (the compiler then vectorised nothing)."""
+    network ``net`` is ``W[l, net]`` (H, H), the hidden layers stored (in, out) for
+    :func:`_layer` (the input layer uses the first n_in rows) and the output layer (out,
+    in) for :func:`_dense` (its first n_out rows); H is the hidden width padded to a
+    multiple of 8 with zeros.  Measured on this project's 2-core machine: about 0.23 us
+    per 4x30 network (0.32 us with every layer in :func:`_dense`, 2.6 us when the layers
+    were a tuple indexed at run time: the compiler then vectorised nothing)."""
     hid = W.shape[2]
     last = W.shape[0] - 1
-    _dense(W, b, 0, net, x, h0, True, hid, n_in)
+    _layer(W, b, 0, net, x, h0, True, hid, n_in)
     a, c = h0, h1
     for layer in range(1, last):
-        _dense(W, b, layer, net, a, c, True, hid, hid)
+        _layer(W, b, layer, net, a, c, True, hid, hid)
         a, c = c, a
     _dense(W, b, last, net, a, c, False, n_out, hid)
     return c
@@ -579,11 +669,12 @@ def _paths_free(paths, low, high, box_lo, box_hi, sph_c, sph_r2, free):
 
 def pack_layers(layers):
     """[(W (N, in, out), b (N, out))] of an MLP with equal hidden layers -> the kernels'
-    (W (L, N, H, H), b (L, N, H)): layer l of network n is ``W[l, n]`` stored (out, in),
-    float32, contiguous, zero-padded to H, the hidden width rounded up to a multiple of 8
-    (and at least the input and output sizes).  A padded unit is ReLU(0) = 0 with outgoing
-    weights 0, so the outputs are those of the unpadded network; the kernels loop over
-    the real input and output sizes only."""
+    (W (L, N, H, H), b (L, N, H)): layer l of network n is ``W[l, n]``, stored (in, out)
+    for every layer but the last (:func:`_layer`) and (out, in) for the last
+    (:func:`_dense`); float32, contiguous, zero-padded to H, the hidden width rounded up
+    to a multiple of 8 (and at least the input and output sizes).  A padded unit is
+    ReLU(0) = 0 with outgoing weights 0, so the outputs are those of the unpadded
+    network; the kernels loop over the real input sizes only."""
     if len(layers) < 2:
         raise ValueError("an MLP for the kernels needs at least one hidden layer")
     n = layers[0][0].shape[0]
@@ -593,7 +684,10 @@ def pack_layers(layers):
     b_all = np.zeros((len(layers), n, hp), np.float32)
     for li, (w, bias) in enumerate(layers):
         n_in, n_out = w.shape[1], w.shape[2]
-        w_all[li, :, :n_out, :n_in] = np.transpose(w, (0, 2, 1))
+        if li < len(layers) - 1:
+            w_all[li, :, :n_in, :n_out] = w
+        else:
+            w_all[li, :, :n_out, :n_in] = np.transpose(w, (0, 2, 1))
         b_all[li, :, :n_out] = bias
     return w_all, b_all
 
