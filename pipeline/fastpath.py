@@ -17,6 +17,15 @@ Conventions (shared with :mod:`pipeline.recall`):
   them (:func:`pipeline.nets.network_layout`).
 * Obstacles are closed sets (touching collides), as in :mod:`pipeline.geometry`:
   boxes ``(nb, dim)`` low/high, spheres ``(ns, dim)`` centres and squared radii.
+* The kernels of one query compile without numba's reference counting (``_nrt=False``,
+  numba's option for code that allocates nothing): they allocate no array and return
+  none (:func:`_net` says which of its two buffers holds its output), so binding,
+  slicing or passing an array costs nothing.  With reference counts, each of those is
+  an atomic increment and decrement: a profile of the batched recall (perf, paper2d)
+  put 26-32% of its time in NRT_incref/NRT_decref.  The small helpers are also inlined
+  by numba into their callers.  Measured on this machine, one thread, paper2d's 500
+  queries: 599,000-650,000 paths/s, against 543,000 with the reference counts gone but
+  no inlining and 420,000 with both (the same answers, to the byte).
 """
 
 from __future__ import annotations
@@ -117,7 +126,7 @@ def _layer(typingctx, W, b, layer, net, x, y, relu, n_out, n_in):
     return sig, codegen
 
 
-@njit(cache=True, nogil=True, fastmath=True, inline="always")
+@njit(cache=True, nogil=True, fastmath=True, inline="always", _nrt=False)
 def _dense(W, b, layer, net, x, y, relu, n_out, n_in):
     """y = W[layer, net, :n_out, :n_in] x + b[layer, net, :n_out] (ReLU where ``relu``), a layer
     stored (out, in): the output layer, whose few outputs (a point's coordinates, the
@@ -172,10 +181,10 @@ def _dense(W, b, layer, net, x, y, relu, n_out, n_in):
         j += 1
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
 def _net(net, x, W, b, n_in, n_out, h0, h1):
-    """Forward network ``net`` on input x (n_in,); returns the buffer (h0 or h1) whose first
-    n_out entries hold the output.
+    """Forward network ``net`` on input x (n_in,); returns True if the output (its first n_out
+    entries) is in h1, False if in h0.
 
     All layers of all networks are one contiguous stack (:func:`pack_layers`): layer l of
     network ``net`` is ``W[l, net]`` (H, H), the hidden layers stored (in, out) for
@@ -188,14 +197,16 @@ def _net(net, x, W, b, n_in, n_out, h0, h1):
     last = W.shape[0] - 1
     _layer(W, b, 0, net, x, h0, True, hid, n_in)
     a, c = h0, h1
+    in_h1 = True  # where c is
     for layer in range(1, last):
         _layer(W, b, layer, net, a, c, True, hid, hid)
         a, c = c, a
+        in_h1 = not in_h1
     _dense(W, b, last, net, a, c, False, n_out, hid)
-    return c
+    return in_h1
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _node_point(W, b, net, ia, ib, t, pts, x, h0, h1):
     """pts[t] = network ``net``'s point between pts[ia] and pts[ib]: the middle of its two
     inputs plus its offset (the scale folded into its last layer), so a point that lies
@@ -204,18 +215,18 @@ def _node_point(W, b, net, ia, ib, t, pts, x, h0, h1):
     for c in range(dim):
         x[c] = pts[ia, c]
         x[dim + c] = pts[ib, c]
-    y = _net(net, x, W, b, 2 * dim, dim, h0, h1)
+    y = h1 if _net(net, x, W, b, 2 * dim, dim, h0, h1) else h0
     for c in range(dim):
         pts[t, c] = 0.5 * (x[c] + x[dim + c]) + y[c]
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _net_of(node, expert, n_experts, m_e):
     """The network of ``node`` (heap order, 1-based) in ``expert``'s hierarchy."""
     return expert * m_e + node - 1 if node <= m_e else n_experts * m_e + node - 1 - m_e
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _recall_levels(W, b, expert, n_experts, m_e, depth, lvl_from, lvl_to, pts, x, h0, h1):
     """Fill the points of levels lvl_from..lvl_to of pts (2^depth + 1, dim) with expert
     ``expert``'s hierarchical recall (pts[0], pts[-1] and the levels above already set)."""
@@ -233,12 +244,12 @@ def _recall_levels(W, b, expert, n_experts, m_e, depth, lvl_from, lvl_to, pts, x
                 x[dim + c] = pts[ib, c]
             node = n + i  # heap order, 1-based
             net = expert * m_e + node - 1 if node <= m_e else n_experts * m_e + node - 1 - m_e
-            y = _net(net, x, W, b, 2 * dim, dim, h0, h1)
+            y = h1 if _net(net, x, W, b, 2 * dim, dim, h0, h1) else h0
             for c in range(dim):
                 pts[t, c] = 0.5 * (x[c] + x[dim + c]) + y[c]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _recall_span(W, b, n_experts, m_e, depth, lvl_from, lo, hi, pts, x, h0, h1):
     """:func:`_recall_levels` from level lvl_from down, for the points inside pts[lo..hi] only
     (a segment of the path whose ends are set; its nodes are the shared ones)."""
@@ -252,7 +263,7 @@ def _recall_span(W, b, n_experts, m_e, depth, lvl_from, lo, hi, pts, x, h0, h1):
                         pts, x, h0, h1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _span_free(pts, pts64, lo, hi, low, high, box_lo, box_hi, sph_c, sph_r2):
     """Points lo..hi of pts inside the bounds, and the chain between them clear."""
     dim = pts.shape[1]
@@ -264,7 +275,7 @@ def _span_free(pts, pts64, lo, hi, low, high, box_lo, box_hi, sph_c, sph_r2):
     return not _segments_hit(pts64, lo, hi, 1, box_lo, box_hi, sph_c, sph_r2)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, high, box_lo,
            box_hi, sph_c, sph_r2, max_combos, margin, adaptive, open_):
     """Search the experts' top levels node by node for a clear path into pts (its ends set):
@@ -325,7 +336,7 @@ def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, 
     return False
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _segments_hit(v, first, last, step, box_lo, box_hi, sph_c, sph_r2, margin=0.0):
     """Does any segment v[k] -> v[k + step], k = first, first + step, ... < last (float64),
     meet an obstacle (grown by ``margin`` on every side, as :meth:`Env.inflated` grows
@@ -396,7 +407,7 @@ def _segments_hit(v, first, last, step, box_lo, box_hi, sph_c, sph_r2, margin=0.
     return False
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _path_free(pts, low, high, box_lo, box_hi, sph_c, sph_r2):
     """Every vertex inside the bounds and no segment meeting an obstacle."""
     m, dim = pts.shape
@@ -407,7 +418,7 @@ def _path_free(pts, low, high, box_lo, box_hi, sph_c, sph_r2):
     return not _segments_hit(pts, 0, m - 1, 1, box_lo, box_hi, sph_c, sph_r2)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _length(pts):
     total = 0.0
     for v in range(pts.shape[0] - 1):
@@ -418,7 +429,7 @@ def _length(pts):
     return total
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _coarse_length(pts, stride):
     total = 0.0
     for v in range(0, pts.shape[0] - stride, stride):
@@ -429,7 +440,7 @@ def _coarse_length(pts, stride):
     return total
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _refine(W, b, expert, n_experts, m_e, depth, known, lo, level0, pts, pts64, x, h0, h1,
             margin, box_lo, box_hi, sph_c, sph_r2, open_):
     """Complete the span of pts that a node of level ``level0`` splits, from pts[lo] to
@@ -478,7 +489,7 @@ def _refine(W, b, expert, n_experts, m_e, depth, known, lo, level0, pts, pts64, 
             open_[t] = True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _straightens(margin, low, high):
     """May recall straighten spans (:func:`_refine`)?  Only where the clearance ``margin``
     dwarfs the float32 rounding of a straightened span's points (a relative 6e-8): 1e-5
@@ -490,7 +501,7 @@ def _straightens(margin, low, high):
     return margin > 1e-5 * scale
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _refined_free(pts, pts64, open_, low, high, box_lo, box_hi, sph_c, sph_r2):
     """Is a path that :func:`_refine` completed clear (exactly, the real obstacles)?
 
@@ -525,7 +536,7 @@ def _scratch(W, GW, n_experts, m1, dim):
             np.empty(m1, dtype=np.bool_), np.empty(n_experts), np.empty(n_experts, dtype=np.int64))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _order(keys, order):
     """order = the indices of keys ascending, ties by index (a stable insertion sort: K is
     at most 16; np.argsort would allocate per query, and from 16 keys its quicksort no
@@ -539,7 +550,23 @@ def _order(keys, order):
         order[j] = i
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
+def _copy_path(cand, e, out):
+    """out = cand[e], element by element (a slice assignment would make views)."""
+    for v in range(out.shape[0]):
+        for c in range(out.shape[1]):
+            out[v, c] = cand[e, v, c]
+
+
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
+def _copy_ends(cand, out):
+    m = out.shape[0] - 1
+    for c in range(out.shape[1]):
+        out[0, c] = cand[0, 0, c]
+        out[m, c] = cand[0, m, c]
+
+
+@njit(cache=True, nogil=True, _nrt=False)
 def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
             box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work):
     """Answer one query into out (m, dim); returns (chosen expert, verified).
@@ -577,7 +604,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
         for c in range(dim):
             x[c] = start[c]
             x[dim + c] = goal[c]
-        scores = _net(0, x, GW, Gb, 2 * dim, n_experts, h0, h1)
+        scores = h1 if _net(0, x, GW, Gb, 2 * dim, n_experts, h0, h1) else h0
         for e in range(n_experts):
             keys[e] = -scores[e] if scores[e] == scores[e] else np.inf  # a NaN score: last
         top = 0  # every level is computed when the candidate's turn comes
@@ -597,10 +624,9 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
             _refine(W, b, e, n_experts, m_e, depth, top, 0, 1, cand[e], pts64, x, h0, h1,
                     margin, box_lo, box_hi, sph_c, sph_r2, open_)
             if _refined_free(cand[e], pts64, open_, low, high, box_lo, box_hi, sph_c, sph_r2):
-                out[:, :] = cand[e]
+                _copy_path(cand, e, out)
                 return e, True
-        out[0, :] = cand[0, 0]
-        out[m, :] = cand[0, m]
+        _copy_ends(cand, out)
         if n_experts > 1 and _mixed(W, b, order, n_experts, m_e, depth, levels, out, pts64, x,
                                     h0, h1, low, high, box_lo, box_hi, sph_c, sph_r2, MAX_MIXES,
                                     margin, True, open_):
@@ -615,19 +641,18 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
             for c in range(dim):
                 pts64[v, c] = cand[e, v, c]
         if _path_free(pts64, low, high, box_lo, box_hi, sph_c, sph_r2):
-            out[:, :] = cand[e]
+            _copy_path(cand, e, out)
             return e, True
         length = _length(cand[e])
         if length < best_len:
             best, best_len = e, length
-    out[0, :] = cand[0, 0]
-    out[m, :] = cand[0, m]
+    _copy_ends(cand, out)
     if not adaptive and n_experts > 1 and _mixed(W, b, order, n_experts, m_e, depth, levels,
                                                  out, pts64, x, h0, h1, low, high, box_lo,
                                                  box_hi, sph_c, sph_r2, MAX_MIXES, margin,
                                                  False, open_):
         return -1, True
-    out[:, :] = cand[best]
+    _copy_path(cand, best, out)
     return best, False
 
 
