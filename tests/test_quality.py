@@ -196,6 +196,37 @@ def test_four_dimensions_end_to_end(workspace):
     assert meta["midpoints"]["depth"] == "auto"
 
 
+@pytest.mark.parametrize("n_in, hidden, layers, n_out", [
+    (4, 30, 4, 2),   # the default 2D network: one run of 32 outputs
+    (6, 40, 3, 3),   # 3D, a width of 40: a run of 32 and a single vector of 8
+    (8, 70, 2, 4),   # 4D, 72 after padding: two runs and a single vector
+    (5, 6, 1, 9),    # an odd input count, a width below one vector, the gate's many outputs
+])
+def test_compiled_network_equals_numpy(n_in, hidden, layers, n_out):
+    """fastpath._net (hidden layers as vector code, stored (in, out); the output layer as dot
+    products) gives each network's numpy forward pass, for every width the padding makes."""
+    from pipeline.fastpath import _net, pack_layers
+
+    rng = np.random.default_rng(n_in * 100 + hidden)
+    sizes = [n_in] + [hidden] * layers + [n_out]
+    k = 5
+    mlp = [(rng.normal(size=(k, a, b)).astype(np.float32) / np.sqrt(a),
+            rng.normal(size=(k, b)).astype(np.float32)) for a, b in zip(sizes[:-1], sizes[1:])]
+    W, b = pack_layers(mlp)
+    h0 = np.empty(W.shape[2], np.float32)
+    h1 = np.empty(W.shape[2], np.float32)
+    for net in range(k):
+        for _ in range(3):
+            x = rng.normal(size=n_in).astype(np.float32)
+            ref = x.astype(np.float64)
+            for i, (w, bias) in enumerate(mlp):
+                ref = ref @ w[net] + bias[net]
+                if i < len(mlp) - 1:
+                    ref = np.maximum(ref, 0.0)
+            got = (h1 if _net(net, x, W, b, n_in, n_out, h0, h1) else h0)[:n_out]
+            assert np.allclose(got, ref, rtol=1e-5, atol=1e-5), (net, got, ref)
+
+
 def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     """The compiled kernel (packed, padded layers) recalls what the BLAS path recalls for the
     expert it chose, and the batched and one-query entry points give the same answers;
