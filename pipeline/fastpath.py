@@ -57,6 +57,10 @@ def _layer(typingctx, W, b, layer, net, x, y, relu, n_out, n_in):
     network).  Measured on this project's 2-core machine, a 4 x 30 network of 2D inputs
     over 28 networks in turn: 0.23 us against 0.32 us (0.16 against 0.29 us when one
     network's weights stay in L1)."""
+    arrays = (W, 4), (b, 3), (x, 1), (y, 1)
+    if not all(isinstance(a, types.Array) and a.dtype == types.float32 and a.layout == "C"
+               and a.ndim == nd for a, nd in arrays):
+        return None  # the code below reads rows by shape: C-contiguous float32 only
     sig = types.void(W, b, layer, net, x, y, relu, n_out, n_in)
 
     def codegen(context, builder, signature, args):
@@ -697,14 +701,15 @@ def pack_layers(layers):
     (W (L, N, H, H), b (L, N, H)): layer l of network n is ``W[l, n]``, stored (in, out)
     for every layer but the last (:func:`_layer`) and (out, in) for the last
     (:func:`_dense`); float32, contiguous, zero-padded to H, the hidden width rounded up
-    to a multiple of 8 (and at least the input and output sizes).  A padded unit is
+    to a multiple of LANES, 8 (and at least the input and output sizes).  A padded unit is
     ReLU(0) = 0 with outgoing weights 0, so the outputs are those of the unpadded
-    network; the kernels loop over the real input sizes only."""
+    network; the kernels loop over the real input sizes of the input layer and the real
+    output sizes of the last layer, and over the padded width in between."""
     if len(layers) < 2:
         raise ValueError("an MLP for the kernels needs at least one hidden layer")
     n = layers[0][0].shape[0]
     width = max(max(w.shape[1], w.shape[2]) for w, _ in layers)
-    hp = -(-width // 8) * 8
+    hp = -(-width // LANES) * LANES  # whole vectors of _layer: every output is written
     w_all = np.zeros((len(layers), n, hp, hp), np.float32)
     b_all = np.zeros((len(layers), n, hp), np.float32)
     for li, (w, bias) in enumerate(layers):
