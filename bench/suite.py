@@ -4,6 +4,7 @@
     python bench/suite.py --retime DIR    # rerun only evaluate in kept workspaces
     python bench/suite.py --retrain DIR   # rerun train and evaluate in kept workspaces
     python bench/suite.py --seed 2        # held-out layouts: same families, another seed
+    python bench/suite.py --env FILE ...  # your own environment files instead of the suite
 
 
 For each layout of ``pipeline.layouts.SUITE`` (seeded: rooms, walls, forests,
@@ -30,6 +31,10 @@ training or recall code that leaves the dataset stages' outputs as they were (ch
 the suite's own (1): layouts that no one has looked at while the defaults were chosen,
 to check that the figures are not the suite's alone.  The shipped layouts are fixed
 files, so they run only with the suite's own seed.
+
+``--env FILE ...`` runs the same measurement on environment files of your own (the
+schema of data/envs/*.yaml) instead of the generated suite: a row per file, named
+by the file's stem.
 """
 
 from __future__ import annotations
@@ -148,7 +153,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=None,
                     help="generate the suite's layouts with this seed (held-out layouts; the "
                          "shipped ones then do not run)")
+    ap.add_argument("--env", nargs="+", metavar="FILE",
+                    help="measure on these environment files instead of the suite")
     args = ap.parse_args()
+    if args.env:
+        missing = [f for f in args.env if not Path(f).is_file()]
+        if missing:
+            ap.error(f"--env: no such file: {', '.join(missing)}")
     rows = []
     keep = args.retrain or args.retime or args.keep
     with (contextlib.nullcontext(keep) if keep else
@@ -156,12 +167,12 @@ def main() -> None:
         base = Path(tmp)
         base.mkdir(parents=True, exist_ok=True)
         code = snapshot(base)
-        cases = []
-        for family, dim, seed in SUITE:
+        cases = [(Path(f).stem, Path(f).resolve()) for f in args.env or ()]
+        for family, dim, seed in () if args.env else SUITE:
             seed = seed if args.seed is None else args.seed
             name = f"{family}{dim}d-s{seed}"
             cases.append((name, write_layout(family, dim, seed, base / "envs" / f"{name}.yaml")))
-        if args.seed is None or args.seed == 1:
+        if not args.env and (args.seed is None or args.seed == 1):
             cases += [(n, ROOT / "data" / "envs" / f"{n}.yaml") for n in SHIPPED]
         for name, env_file in cases:
             if args.only and name not in args.only:
