@@ -211,6 +211,9 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
             "params": params.section_dict("train"), "seed": params.seed,
             "epochs_run": info["epochs_run"], "best_epoch": info["best_epoch"], "steps": info["steps"],
             "best_epochs": info["best_epochs"],
+            # the share of pairs for which some expert's recalled path (the full hierarchy) is
+            # collision-free: below the oracle's, the networks underfit
+            "clear_share": info.get("clear_share"),
             "train_loss_at_best": [curves["train"][e][j] if e >= 0 else None for j, e in enumerate(best)],
             "val_loss_at_best": ([curves["val"][e][j] if e >= 0 else info["warm_start_val"][j]
                                   for j, e in enumerate(best)] if curves["val"] else None),

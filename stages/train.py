@@ -24,27 +24,37 @@ from pipeline.training import (GATE_LAYERS, GATE_UNITS, CurvesPlot, MidpointData
                                route_tables, save_model, split_pairs)
 
 
-def gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals):
-    """Per pair: the expert whose *recalled* path (not teacher-forced) is the shortest of
-    the experts' exactly collision-free paths, which is what recall should try first;
-    where none is free, the expert that fits the pair's own route best."""
+def recalled_free(model, cfg, env, depth, scale, starts, goals):
+    """Each expert's *recalled* path (the full hierarchy, not teacher-forced) for these
+    pairs, checked exactly against the real obstacles: (free (n, K), length (n, K))."""
     import json as _json
 
     from pipeline.recall import Model
 
-    labels = assign_pairs(model, xn[:, rows], yo[:, rows], cfg)
-    if not len(rows):
-        return labels
     node, _ = network_layout(2**depth - 1, cfg.experts, cfg.expert_nodes)
     bare = Model(depth=depth, dim=env.dimension, low=np.asarray(env.bounds.low, float),
                  high=np.asarray(env.bounds.high, float), layers=model.numpy_layers(), card={},
                  env_json=_json.dumps(env.to_json()), experts=cfg.experts,
                  expert_nodes=cfg.expert_nodes, out_scale=np.asarray(scale, np.float32)[node])
-    cand = bare.candidates(starts[rows], goals[rows])  # (n, K, 2^d + 1, dim)
+    cand = bare.candidates(starts, goals)  # (n, K, 2^d + 1, dim)
     n, k = cand.shape[:2]
     flat = cand.reshape(n * k, *cand.shape[2:]).astype(np.float64)
     free = bare.obstacles.paths_free(flat).reshape(n, k)
     length = np.linalg.norm(np.diff(flat, axis=1), axis=2).sum(axis=1).reshape(n, k)
+    return free, length
+
+
+def gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals, clear=None):
+    """Per pair: the expert whose *recalled* path (not teacher-forced) is the shortest of
+    the experts' exactly collision-free paths, which is what recall should try first;
+    where none is free, the expert that fits the pair's own route best.  ``clear``: a
+    dict that receives the share of these pairs with some expert's path free."""
+    labels = assign_pairs(model, xn[:, rows], yo[:, rows], cfg)
+    if not len(rows):
+        return labels
+    free, length = recalled_free(model, cfg, env, depth, scale, starts[rows], goals[rows])
+    if clear is not None:
+        clear["share"] = float(free.any(axis=1).mean())
     best = np.where(free, length, np.inf).argmin(axis=1)
     return np.where(free.any(axis=1), best, labels)
 
@@ -55,11 +65,12 @@ def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, sta
     whose recalled path is the shortest clear one, :func:`gate_labels`): (BatchedMLP of one
     network, {"train": acc, "val": acc}).  ``init_flat``: a warm start's previous gate."""
     k = cfg.experts
+    clear = [{}, {}]
     if env is None:
         labels = [assign_pairs(model, xn[:, rows], yo[:, rows], cfg) for rows in (tr, va)]
     else:
-        labels = [gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals)
-                  for rows in (tr, va)]
+        labels = [gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals, c)
+                  for rows, c in zip((tr, va), clear)]
     onehot = [np.eye(k, dtype=np.float32)[lab][None] for lab in labels]
     gcfg = TrainConfig(hidden_layers=GATE_LAYERS, hidden_units=GATE_UNITS,
                        batch_size=cfg.batch_size, lr=cfg.lr, max_epochs=cfg.max_epochs,
@@ -70,7 +81,24 @@ def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, sta
     for name, rows, lab in (("train", tr, labels[0]), ("val", va, labels[1])):
         if len(rows):
             acc[name] = float((gate.forward_np(xn[:1, rows])[0].argmax(1) == lab).mean())
-    return gate, acc
+    return gate, acc, {n: c["share"] for n, c in zip(("train", "val"), clear) if "share" in c}
+
+
+UNDERFIT_SHARE = 0.98  # below this share of clear training pairs, the train stage says so
+
+
+def underfit_note(clear: dict) -> str | None:
+    """The train stage's warning where the networks do not fit their own training pairs:
+    a layout whose recall will mostly need repair, and what to change (README: Layouts of
+    other kinds, measured)."""
+    share = clear.get("train")
+    if share is None or share >= UNDERFIT_SHARE:
+        return None
+    val = f", {clear['val'] * 100:.1f}% of the validation pairs" if "val" in clear else ""
+    return (f"train: warning: some expert recalls a collision-free path for only {share * 100:.1f}% "
+            f"of the training pairs{val}: the networks underfit this layout (wide start and goal "
+            f"regions need more data); more pairs (sample.n_pairs) and epochs "
+            f"(train.max_epochs) raise it, see the README's 'Layouts of other kinds'")
 
 
 def run_train(params: Params, root: Path = Path(".")) -> dict:
@@ -133,6 +161,13 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
             if warm is not None:
                 info["warm_start"]["gate"] = "warm" if gate_flat is not None else "cold"
             info["gate_accuracy"] = gate[1]
+            info["clear_share"] = gate[2]
+        else:  # one hierarchy: the same check of its recalled paths, without a gate
+            dim = env.dimension
+            info["clear_share"] = {
+                name: float(recalled_free(model, cfg, env, depth, scale, data.x[0, rows, :dim],
+                                          data.x[0, rows, dim:])[0].any(axis=1).mean())
+                for name, rows in (("train", tr), ("val", va)) if len(rows)}
         with art.atomic_dir(root / paths.MODEL_DIR) as model_dir:  # the whole folder, or nothing
             save_model(model_dir, model, curves, info, env, depth, params, scale,
                        dataset_md5=md5_file(root / paths.MIDPOINTS),
@@ -157,6 +192,9 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     say(f"train: {data.k} networks{experts} on {len(train_ids)} pairs ({len(val_ids)} validation, "
         f"{len(test_ids)} held out), {info['epochs_run']} epochs in {info['train_seconds']:.2f} s; "
         f"best validation epochs {info['best_epochs']}")
+    note = underfit_note(info["clear_share"])
+    if note:
+        say(note)
     return {**info, "final_val": final_val}
 
 

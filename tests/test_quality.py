@@ -523,3 +523,37 @@ class TestAlternativeRoutes:
         assert free.mean(axis=0).min() > 0.9  # each expert alone answers nearly every query
         mid_side = np.sign(cand[:, :, 2, 1]).mean(axis=0)
         assert mid_side.min() < -0.9 and mid_side.max() > 0.9  # one above, one below
+
+
+def test_train_reports_the_share_of_pairs_its_networks_answer_clear(workspace):
+    """The card's clear_share is the share of training (and validation) pairs for which some
+    expert's recalled path is exactly collision-free, checked here independently of the
+    train stage, with a gate (3 experts) and with one hierarchy; below 98% the stage says
+    that the networks underfit."""
+    import pyarrow.parquet as pq
+
+    from pipeline.recall import load_model
+    from pipeline.training import split_pairs
+
+    rel = workspace.write_env(copy.deepcopy(TINY_2D))
+    for experts in (3, 1):  # the second run retrains only: the datasets are up to date
+        doc = workspace.write_params(rel, sample={"n_pairs": 60},
+                                     train={"experts": experts, "max_epochs": 3})
+        proc = workspace.cli("run", "train", check=True)
+        card = json.loads(workspace.file(f"{paths.MODEL_DIR}/card.json").read_text())
+        share = card["training"]["clear_share"]
+        assert set(share) == {"train", "val"} and card["experts"] == experts
+        model = load_model(workspace.file(paths.MODEL_DIR))
+        smooth = pq.read_table(workspace.file(paths.PATHS_SMOOTH)).to_pydict()
+        ends = {pid: (s, g) for pid, s, g in zip(smooth["pair_id"], smooth["start"], smooth["goal"])}
+        tr, va, _te = split_pairs(np.array(sorted(ends)), doc["train"]["n_test"],
+                                  doc["train"]["val_fraction"], doc["seed"])
+        env = load_env(workspace.file(rel))
+        for name, ids in (("train", tr), ("val", va)):
+            s = np.array([ends[i][0] for i in ids])
+            g = np.array([ends[i][1] for i in ids])
+            cand = model.candidates(s, g).astype(float)  # (n, K, 2^d + 1, dim)
+            hit = collides(cand.reshape(-1, *cand.shape[2:]), env).reshape(cand.shape[:2])
+            assert share[name] == pytest.approx((~hit).any(axis=1).mean())
+        assert share["train"] < 0.98  # three epochs on 60 pairs: not fitted
+        assert "the networks underfit this layout" in proc.stderr
