@@ -117,6 +117,13 @@ class TrainParams:
     warm_lr: float = spec(0.002, kind=float, lo=1e-7, hi=1.0,
                           doc="with reuse warm: the first learning rate (below lr: Adam's first "
                               "steps at the full rate throw a trained model off its optimum)")
+    fit_target: float = spec(0.98, kind=float, lo=0.0, hi=1.0,
+                             doc="the share of training pairs that some expert must answer with a "
+                                 "collision-free recalled path; below it the networks underfit")
+    fit_rounds: int = spec(0, kind=int, lo=0, hi=10,
+                           doc="below fit_target after the schedule: up to N more schedules of "
+                               "max_epochs from the weights reached, at half the rate, while the "
+                               "share rises; 0: never (the paper)")
 
 
 @dataclass(frozen=True)

@@ -214,6 +214,7 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
             # the share of pairs for which some expert's recalled path (the full hierarchy) is
             # collision-free: below the oracle's, the networks underfit
             "clear_share": info.get("clear_share"),
+            "fit_rounds": info.get("fit_rounds"),  # more schedules where they underfit
             "train_loss_at_best": [curves["train"][e][j] if e >= 0 else None for j, e in enumerate(best)],
             "val_loss_at_best": ([curves["val"][e][j] if e >= 0 else info["warm_start_val"][j]
                                   for j, e in enumerate(best)] if curves["val"] else None),

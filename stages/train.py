@@ -101,6 +101,54 @@ def underfit_note(clear: dict) -> str | None:
             f"(train.max_epochs) raise it, see the README's 'Layouts of other kinds'")
 
 
+def clear_share(model, cfg, env, depth, scale, starts, goals) -> float:
+    """The share of these pairs for which some expert's recalled path is collision-free."""
+    return float(recalled_free(model, cfg, env, depth, scale, starts, goals)[0].any(axis=1).mean())
+
+
+def fit_further(model, curves, info, tp, cfg, env, depth, scale, starts, goals, tr, arrays,
+                routes, val_routes, threads):
+    """Where the trained networks answer fewer than ``tp.fit_target`` of their own training
+    pairs with a clear path (they underfit: wide start and goal regions), train up to
+    ``tp.fit_rounds`` more schedules of ``max_epochs`` from the weights reached, the rate
+    decaying from half of ``lr``, while the share rises; a round that does not raise it is
+    dropped.  Each network keeps its best validation epoch across the rounds (the round's
+    start is its epoch 0).  Returns (model, curves, info), the curves and epochs continued;
+    ``info["fit_rounds"]`` says what each round did."""
+    rounds = []
+    if not tp.fit_rounds:
+        return model, curves, info
+    share = clear_share(model, cfg, env, depth, scale, starts[tr], goals[tr])
+    more = dataclasses.replace(cfg, lr=cfg.lr / 2, patience=0, patience_on_mean=False)
+    while len(rounds) < tp.fit_rounds and share < tp.fit_target:
+        say(f"train: some expert recalls a clear path for {share * 100:.1f}% of the training "
+            f"pairs (train.fit_target {tp.fit_target * 100:g}%): {cfg.max_epochs} more epochs "
+            f"from the weights reached, from lr {more.lr:g} (round {len(rounds) + 1} of "
+            f"{tp.fit_rounds})")
+        m2, c2, i2 = train_batched(*arrays, more, init_flat=model.flat.numpy().copy(),
+                                   routes=routes, val_routes=val_routes, threads=threads)
+        after = clear_share(m2, cfg, env, depth, scale, starts[tr], goals[tr])
+        rounds.append({"epochs": i2["epochs_run"], "lr": more.lr, "clear_share_before": share,
+                       "clear_share_after": after, "kept": after > share})
+        info["train_seconds"] += i2["train_seconds"]  # spent either way
+        if after <= share:
+            break
+        model, share = m2, after
+        n1 = len(curves["epoch"])
+        curves = {"epoch": curves["epoch"] + [n1 + e for e in c2["epoch"]],
+                  "train": curves["train"] + c2["train"], "val": curves["val"] + c2["val"]}
+        info = {**info, "epochs_run": info["epochs_run"] + i2["epochs_run"],
+                "steps": info["steps"] + i2["steps"], "expert_pairs": i2["expert_pairs"],
+                "best_epochs": [b1 if b2 == 0 else n1 + b2
+                                for b1, b2 in zip(info["best_epochs"], i2["best_epochs"])]}
+        info["best_epoch"] = max(info["best_epochs"])
+    if rounds:
+        say(f"train: after {len(rounds)} more round(s): {share * 100:.1f}% of the training pairs "
+            f"answered clear")
+    info["fit_rounds"] = rounds
+    return model, curves, info
+
+
 def run_train(params: Params, root: Path = Path(".")) -> dict:
     env = load_env(root / params.env)
     table, meta = art.read_table(root / paths.MIDPOINTS, "midpoints", env)
@@ -148,6 +196,10 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         info["warm_start"] = {"derived_from": {"path": paths.MODEL_DIR, "md5": warm_md5},
                               "epochs": tp.warm_epochs, "patience": tp.warm_patience,
                               "lr": tp.warm_lr}
+    starts, goals = data.x[0, :, :env.dimension], data.x[0, :, env.dimension:]
+    model, curves, info = fit_further(model, curves, info, tp, cfg, env, depth, scale, starts,
+                                      goals, tr, (xn[:, tr], yo[:, tr], xn[:, va], yo[:, va]),
+                                      routes, val_routes, threads)
     plot = None
     try:
         plot = CurvesPlot(curves, model.k)  # drawn beside the gate's training
@@ -163,10 +215,8 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
             info["gate_accuracy"] = gate[1]
             info["clear_share"] = gate[2]
         else:  # one hierarchy: the same check of its recalled paths, without a gate
-            dim = env.dimension
             info["clear_share"] = {
-                name: float(recalled_free(model, cfg, env, depth, scale, data.x[0, rows, :dim],
-                                          data.x[0, rows, dim:])[0].any(axis=1).mean())
+                name: clear_share(model, cfg, env, depth, scale, starts[rows], goals[rows])
                 for name, rows in (("train", tr), ("val", va)) if len(rows)}
         with art.atomic_dir(root / paths.MODEL_DIR) as model_dir:  # the whole folder, or nothing
             save_model(model_dir, model, curves, info, env, depth, params, scale,
@@ -180,7 +230,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     art.write_json(root / paths.TRAIN_TIMING, {
         "train_seconds": info["train_seconds"], "epochs_run": info["epochs_run"],
         "steps": info["steps"], "networks": data.k, "train_pairs": len(train_ids),
-        "warm_start": info.get("warm_start"),
+        "warm_start": info.get("warm_start"), "fit_rounds": info.get("fit_rounds"),
         "note": "wall-clock time varies run to run; it is kept out of the model card"})
     final_val = ([curves["val"][e - 1][j] if e > 0 else info["warm_start_val"][j]
                   for j, e in enumerate(info["best_epochs"])] if curves["val"] else None)

@@ -536,13 +536,24 @@ def test_train_reports_the_share_of_pairs_its_networks_answer_clear(workspace):
     from pipeline.training import split_pairs
 
     rel = workspace.write_env(copy.deepcopy(TINY_2D))
-    for experts in (3, 1):  # the second run retrains only: the datasets are up to date
+    for experts, rounds in ((3, 1), (1, 0)):  # the second run retrains only
         doc = workspace.write_params(rel, sample={"n_pairs": 60},
-                                     train={"experts": experts, "max_epochs": 3})
+                                     train={"experts": experts, "max_epochs": 3,
+                                            "fit_rounds": rounds})
         proc = workspace.cli("run", "train", check=True)
         card = json.loads(workspace.file(f"{paths.MODEL_DIR}/card.json").read_text())
         share = card["training"]["clear_share"]
         assert set(share) == {"train", "val"} and card["experts"] == experts
+        curves = pq.read_table(workspace.file(paths.LEARNING_CURVES)).to_pydict()
+        done = card["training"]["fit_rounds"] or []
+        assert len(done) == rounds  # three epochs do not fit: the one round ran
+        kept = [r for r in done if r["kept"]]
+        assert all(r["clear_share_after"] > r["clear_share_before"] for r in kept)
+        if rounds:
+            assert done[0]["clear_share_before"] < 0.98 and "more epochs from the weights" in proc.stderr
+        epochs = 3 + sum(r["epochs"] for r in kept)  # a round that did not help is dropped
+        assert card["training"]["epochs_run"] == epochs == max(curves["epoch"])
+        assert all(1 <= e <= epochs for e in card["training"]["best_epochs"])
         model = load_model(workspace.file(paths.MODEL_DIR))
         smooth = pq.read_table(workspace.file(paths.PATHS_SMOOTH)).to_pydict()
         ends = {pid: (s, g) for pid, s, g in zip(smooth["pair_id"], smooth["start"], smooth["goal"])}
@@ -555,5 +566,7 @@ def test_train_reports_the_share_of_pairs_its_networks_answer_clear(workspace):
             cand = model.candidates(s, g).astype(float)  # (n, K, 2^d + 1, dim)
             hit = collides(cand.reshape(-1, *cand.shape[2:]), env).reshape(cand.shape[:2])
             assert share[name] == pytest.approx((~hit).any(axis=1).mean())
-        assert share["train"] < 0.98  # three epochs on 60 pairs: not fitted
-        assert "the networks underfit this layout" in proc.stderr
+        if not rounds:  # three epochs on 60 pairs do not fit
+            assert share["train"] < 0.98 and "the networks underfit this layout" in proc.stderr
+        else:
+            assert (share["train"] < 0.98) == ("the networks underfit this layout" in proc.stderr)
