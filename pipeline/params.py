@@ -118,8 +118,8 @@ class TrainParams:
                           doc="with reuse warm: the first learning rate (below lr: Adam's first "
                               "steps at the full rate throw a trained model off its optimum)")
     fit_target: float = spec(0.98, kind=float, lo=0.0, hi=1.0,
-                             doc="the share of training pairs that some expert must answer with a "
-                                 "collision-free recalled path; below it the networks underfit")
+                             doc="the share of training pairs that recall must answer with a "
+                                 "collision-free path from the networks; below it they underfit")
     fit_rounds: int = spec(0, kind=int, lo=0, hi=10,
                            doc="below fit_target after the schedule: up to N more schedules of "
                                "max_epochs from the weights reached, at half the rate, while the "

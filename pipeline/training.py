@@ -211,8 +211,8 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
             "params": params.section_dict("train"), "seed": params.seed,
             "epochs_run": info["epochs_run"], "best_epoch": info["best_epoch"], "steps": info["steps"],
             "best_epochs": info["best_epochs"],
-            # the share of pairs for which some expert's recalled path (the full hierarchy) is
-            # collision-free: below the oracle's, the networks underfit
+            # the share of the training and validation pairs that recall answers with a
+            # collision-free path from the networks alone: below the oracle's, they underfit
             "clear_share": info.get("clear_share"),
             "fit_rounds": info.get("fit_rounds"),  # more schedules where they underfit
             "train_loss_at_best": [curves["train"][e][j] if e >= 0 else None for j, e in enumerate(best)],

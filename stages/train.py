@@ -24,18 +24,23 @@ from pipeline.training import (GATE_LAYERS, GATE_UNITS, CurvesPlot, MidpointData
                                route_tables, save_model, split_pairs)
 
 
-def recalled_free(model, cfg, env, depth, scale, starts, goals):
-    """Each expert's *recalled* path (the full hierarchy, not teacher-forced) for these
-    pairs, checked exactly against the real obstacles: (free (n, K), length (n, K))."""
+def bare_model(model, cfg, env, depth, scale):
+    """The trained networks as a recall :class:`~pipeline.recall.Model` without a gate."""
     import json as _json
 
     from pipeline.recall import Model
 
     node, _ = network_layout(2**depth - 1, cfg.experts, cfg.expert_nodes)
-    bare = Model(depth=depth, dim=env.dimension, low=np.asarray(env.bounds.low, float),
+    return Model(depth=depth, dim=env.dimension, low=np.asarray(env.bounds.low, float),
                  high=np.asarray(env.bounds.high, float), layers=model.numpy_layers(), card={},
                  env_json=_json.dumps(env.to_json()), experts=cfg.experts,
                  expert_nodes=cfg.expert_nodes, out_scale=np.asarray(scale, np.float32)[node])
+
+
+def recalled_free(model, cfg, env, depth, scale, starts, goals):
+    """Each expert's *recalled* path (the full hierarchy, not teacher-forced) for these
+    pairs, checked exactly against the real obstacles: (free (n, K), length (n, K))."""
+    bare = bare_model(model, cfg, env, depth, scale)
     cand = bare.candidates(starts, goals)  # (n, K, 2^d + 1, dim)
     n, k = cand.shape[:2]
     flat = cand.reshape(n * k, *cand.shape[2:]).astype(np.float64)
@@ -44,17 +49,14 @@ def recalled_free(model, cfg, env, depth, scale, starts, goals):
     return free, length
 
 
-def gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals, clear=None):
+def gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals):
     """Per pair: the expert whose *recalled* path (not teacher-forced) is the shortest of
     the experts' exactly collision-free paths, which is what recall should try first;
-    where none is free, the expert that fits the pair's own route best.  ``clear``: a
-    dict that receives the share of these pairs with some expert's path free."""
+    where none is free, the expert that fits the pair's own route best."""
     labels = assign_pairs(model, xn[:, rows], yo[:, rows], cfg)
     if not len(rows):
         return labels
     free, length = recalled_free(model, cfg, env, depth, scale, starts[rows], goals[rows])
-    if clear is not None:
-        clear["share"] = float(free.any(axis=1).mean())
     best = np.where(free, length, np.inf).argmin(axis=1)
     return np.where(free.any(axis=1), best, labels)
 
@@ -65,12 +67,11 @@ def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, sta
     whose recalled path is the shortest clear one, :func:`gate_labels`): (BatchedMLP of one
     network, {"train": acc, "val": acc}).  ``init_flat``: a warm start's previous gate."""
     k = cfg.experts
-    clear = [{}, {}]
     if env is None:
         labels = [assign_pairs(model, xn[:, rows], yo[:, rows], cfg) for rows in (tr, va)]
     else:
-        labels = [gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals, c)
-                  for rows, c in zip((tr, va), clear)]
+        labels = [gate_labels(model, cfg, env, depth, scale, xn, yo, rows, starts, goals)
+                  for rows in (tr, va)]
     onehot = [np.eye(k, dtype=np.float32)[lab][None] for lab in labels]
     gcfg = TrainConfig(hidden_layers=GATE_LAYERS, hidden_units=GATE_UNITS,
                        batch_size=cfg.batch_size, lr=cfg.lr, max_epochs=cfg.max_epochs,
@@ -81,7 +82,7 @@ def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, sta
     for name, rows, lab in (("train", tr, labels[0]), ("val", va, labels[1])):
         if len(rows):
             acc[name] = float((gate.forward_np(xn[:1, rows])[0].argmax(1) == lab).mean())
-    return gate, acc, {n: c["share"] for n, c in zip(("train", "val"), clear) if "share" in c}
+    return gate, acc
 
 
 UNDERFIT_SHARE = 0.98  # below this share of clear training pairs, the train stage says so
@@ -95,21 +96,26 @@ def underfit_note(clear: dict) -> str | None:
     if share is None or share >= UNDERFIT_SHARE:
         return None
     val = f", {clear['val'] * 100:.1f}% of the validation pairs" if "val" in clear else ""
-    return (f"train: warning: some expert recalls a collision-free path for only {share * 100:.1f}% "
-            f"of the training pairs{val}: the networks underfit this layout (wide start and goal "
+    return (f"train: warning: recall answers only {share * 100:.1f}% of the training pairs{val} "
+            f"with a collision-free path: the networks underfit this layout (wide start and goal "
             f"regions need more data); more pairs (sample.n_pairs) and epochs "
             f"(train.max_epochs) raise it, see the README's 'Layouts of other kinds'")
 
 
 def clear_share(model, cfg, env, depth, scale, starts, goals) -> float:
-    """The share of these pairs for which some expert's recalled path is collision-free."""
-    return float(recalled_free(model, cfg, env, depth, scale, starts, goals)[0].any(axis=1).mean())
+    """The share of these pairs that recall answers with an exactly collision-free path from
+    the networks alone (an expert's, or a mix of the experts' top levels: Model.plan's
+    verified answers; its gate decides only the order of the tries)."""
+    if not len(starts):
+        return float("nan")
+    bare = bare_model(model, cfg, env, depth, scale)
+    return float(bare.plan(starts, goals, adaptive=False)[1].mean())
 
 
 def fit_further(model, curves, info, tp, cfg, env, depth, scale, starts, goals, tr, arrays,
                 routes, val_routes, threads):
-    """Where the trained networks answer fewer than ``tp.fit_target`` of their own training
-    pairs with a clear path (they underfit: wide start and goal regions), train up to
+    """Where recall from the trained networks answers fewer than ``tp.fit_target`` of their
+    own training pairs with a clear path (:func:`clear_share`; they underfit: wide start and goal regions), train up to
     ``tp.fit_rounds`` more schedules of ``max_epochs`` from the weights reached, the rate
     decaying from half of ``lr``, while the share rises; a round that does not raise it is
     dropped.  Each network keeps its best validation epoch across the rounds (the round's
@@ -121,8 +127,8 @@ def fit_further(model, curves, info, tp, cfg, env, depth, scale, starts, goals, 
     share = clear_share(model, cfg, env, depth, scale, starts[tr], goals[tr])
     more = dataclasses.replace(cfg, lr=cfg.lr / 2, patience=0, patience_on_mean=False)
     while len(rounds) < tp.fit_rounds and share < tp.fit_target:
-        say(f"train: some expert recalls a clear path for {share * 100:.1f}% of the training "
-            f"pairs (train.fit_target {tp.fit_target * 100:g}%): {cfg.max_epochs} more epochs "
+        say(f"train: recall answers {share * 100:.1f}% of the training pairs with a clear path "
+            f"(train.fit_target {tp.fit_target * 100:g}%): {cfg.max_epochs} more epochs "
             f"from the weights reached, from lr {more.lr:g} (round {len(rounds) + 1} of "
             f"{tp.fit_rounds})")
         m2, c2, i2 = train_batched(*arrays, more, init_flat=model.flat.numpy().copy(),
@@ -213,11 +219,9 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
             if warm is not None:
                 info["warm_start"]["gate"] = "warm" if gate_flat is not None else "cold"
             info["gate_accuracy"] = gate[1]
-            info["clear_share"] = gate[2]
-        else:  # one hierarchy: the same check of its recalled paths, without a gate
-            info["clear_share"] = {
-                name: clear_share(model, cfg, env, depth, scale, starts[rows], goals[rows])
-                for name, rows in (("train", tr), ("val", va)) if len(rows)}
+        info["clear_share"] = {
+            name: clear_share(model, cfg, env, depth, scale, starts[rows], goals[rows])
+            for name, rows in (("train", tr), ("val", va)) if len(rows)}
         with art.atomic_dir(root / paths.MODEL_DIR) as model_dir:  # the whole folder, or nothing
             save_model(model_dir, model, curves, info, env, depth, params, scale,
                        dataset_md5=md5_file(root / paths.MIDPOINTS),

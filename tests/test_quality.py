@@ -526,10 +526,10 @@ class TestAlternativeRoutes:
 
 
 def test_train_reports_the_share_of_pairs_its_networks_answer_clear(workspace):
-    """The card's clear_share is the share of training (and validation) pairs for which some
-    expert's recalled path is exactly collision-free, checked here independently of the
-    train stage, with a gate (3 experts) and with one hierarchy; below 98% the stage says
-    that the networks underfit."""
+    """The card's clear_share is the share of training (and validation) pairs that recall
+    answers with an exactly collision-free path (checked here on the saved model, with the
+    reference check), with a gate (3 experts) and with one hierarchy; fit_rounds trains
+    more where it is below fit_target, and below 98% the stage says that they underfit."""
     import pyarrow.parquet as pq
 
     from pipeline.recall import load_model
@@ -563,9 +563,12 @@ def test_train_reports_the_share_of_pairs_its_networks_answer_clear(workspace):
         for name, ids in (("train", tr), ("val", va)):
             s = np.array([ends[i][0] for i in ids])
             g = np.array([ends[i][1] for i in ids])
-            cand = model.candidates(s, g).astype(float)  # (n, K, 2^d + 1, dim)
+            paths_, verified, _ = model.plan(s, g)  # the saved model, with its gate
+            assert np.array_equal(verified, ~collides(paths_.astype(float), env))
+            assert share[name] == pytest.approx(verified.mean())
+            cand = model.candidates(s, g).astype(float)  # (n, K, 2^d + 1, dim): each expert's
             hit = collides(cand.reshape(-1, *cand.shape[2:]), env).reshape(cand.shape[:2])
-            assert share[name] == pytest.approx((~hit).any(axis=1).mean())
+            assert share[name] >= (~hit).any(axis=1).mean()  # ... and mixes of them
         if not rounds:  # three epochs on 60 pairs do not fit
             assert share["train"] < 0.98 and "the networks underfit this layout" in proc.stderr
         else:
