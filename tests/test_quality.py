@@ -551,6 +551,11 @@ def test_train_reports_the_share_of_pairs_its_networks_answer_clear(workspace):
         assert all(r["clear_share_after"] > r["clear_share_before"] for r in kept)
         if rounds:
             assert done[0]["clear_share_before"] < 0.98 and "more epochs from the weights" in proc.stderr
+            weights = workspace.file(paths.MODEL_WEIGHTS).read_bytes()
+            workspace.write_params(rel, sample={"n_pairs": 60}, resources={"n_jobs": 1},
+                                   train={"experts": experts, "max_epochs": 3, "fit_rounds": rounds})
+            workspace.cli("run", "train", "--single", "--force", check=True)
+            assert workspace.file(paths.MODEL_WEIGHTS).read_bytes() == weights  # 1 thread or 2
         epochs = 3 + sum(r["epochs"] for r in kept)  # a round that did not help is dropped
         assert card["training"]["epochs_run"] == epochs == max(curves["epoch"])
         assert all(1 <= e <= epochs for e in card["training"]["best_epochs"])
