@@ -85,15 +85,12 @@ def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, sta
     return gate, acc
 
 
-UNDERFIT_SHARE = 0.98  # below this share of clear training pairs, the train stage says so
-
-
-def underfit_note(clear: dict) -> str | None:
-    """The train stage's warning where the networks do not fit their own training pairs:
-    a layout whose recall will mostly need repair, and what to change (README: Layouts of
-    other kinds, measured)."""
+def underfit_note(clear: dict, target: float) -> str | None:
+    """The train stage's warning where the networks do not fit their own training pairs
+    (a share below ``target``, train.fit_target): a layout whose recall will mostly need
+    repair, and what to change (README: Layouts of other kinds, measured)."""
     share = clear.get("train")
-    if share is None or share >= UNDERFIT_SHARE:
+    if share is None or share >= target:
         return None
     val = f", {clear['val'] * 100:.1f}% of the validation pairs" if "val" in clear else ""
     return (f"train: warning: recall answers only {share * 100:.1f}% of the training pairs{val} "
@@ -112,19 +109,19 @@ def clear_share(model, cfg, env, depth, scale, starts, goals) -> float:
     return float(bare.plan(starts, goals, adaptive=False)[1].mean())
 
 
-def fit_further(model, curves, info, tp, cfg, env, depth, scale, starts, goals, tr, arrays,
-                routes, val_routes, threads):
+def fit_further(model, curves, info, share, tp, cfg, env, depth, scale, starts, goals, tr,
+                arrays, routes, val_routes, threads):
     """Where recall from the trained networks answers fewer than ``tp.fit_target`` of their
     own training pairs with a clear path (:func:`clear_share`; they underfit: wide start and goal regions), train up to
     ``tp.fit_rounds`` more schedules of ``max_epochs`` from the weights reached, the rate
     decaying from half of ``lr``, while the share rises; a round that does not raise it is
     dropped.  Each network keeps its best validation epoch across the rounds (the round's
-    start is its epoch 0).  Returns (model, curves, info), the curves and epochs continued;
-    ``info["fit_rounds"]`` says what each round did."""
-    rounds = []
+    start is its epoch 0).  ``share``: the trained networks' :func:`clear_share` of the
+    training pairs.  Returns (model, curves, info, share), the curves and epochs continued
+    and the share of the model returned; ``info["fit_rounds"]`` says what each round did."""
     if not tp.fit_rounds:
-        return model, curves, info
-    share = clear_share(model, cfg, env, depth, scale, starts[tr], goals[tr])
+        return model, curves, info, share
+    rounds = []
     more = dataclasses.replace(cfg, lr=cfg.lr / 2, patience=0, patience_on_mean=False)
     while len(rounds) < tp.fit_rounds and share < tp.fit_target:
         say(f"train: recall answers {share * 100:.1f}% of the training pairs with a clear path "
@@ -152,7 +149,7 @@ def fit_further(model, curves, info, tp, cfg, env, depth, scale, starts, goals, 
         say(f"train: after {len(rounds)} more round(s): {share * 100:.1f}% of the training pairs "
             f"answered clear")
     info["fit_rounds"] = rounds
-    return model, curves, info
+    return model, curves, info, share
 
 
 def run_train(params: Params, root: Path = Path(".")) -> dict:
@@ -203,9 +200,10 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                               "epochs": tp.warm_epochs, "patience": tp.warm_patience,
                               "lr": tp.warm_lr}
     starts, goals = data.x[0, :, :env.dimension], data.x[0, :, env.dimension:]
-    model, curves, info = fit_further(model, curves, info, tp, cfg, env, depth, scale, starts,
-                                      goals, tr, (xn[:, tr], yo[:, tr], xn[:, va], yo[:, va]),
-                                      routes, val_routes, threads)
+    train_share = clear_share(model, cfg, env, depth, scale, starts[tr], goals[tr])
+    model, curves, info, train_share = fit_further(
+        model, curves, info, train_share, tp, cfg, env, depth, scale, starts, goals, tr,
+        (xn[:, tr], yo[:, tr], xn[:, va], yo[:, va]), routes, val_routes, threads)
     plot = None
     try:
         plot = CurvesPlot(curves, model.k)  # drawn beside the gate's training
@@ -219,9 +217,10 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
             if warm is not None:
                 info["warm_start"]["gate"] = "warm" if gate_flat is not None else "cold"
             info["gate_accuracy"] = gate[1]
-        info["clear_share"] = {
-            name: clear_share(model, cfg, env, depth, scale, starts[rows], goals[rows])
-            for name, rows in (("train", tr), ("val", va)) if len(rows)}
+        info["clear_share"] = {"train": train_share} if len(tr) else {}
+        if len(va):  # the training pairs' share is fit_further's, of this very model
+            info["clear_share"]["val"] = clear_share(model, cfg, env, depth, scale, starts[va],
+                                                     goals[va])
         with art.atomic_dir(root / paths.MODEL_DIR) as model_dir:  # the whole folder, or nothing
             save_model(model_dir, model, curves, info, env, depth, params, scale,
                        dataset_md5=md5_file(root / paths.MIDPOINTS),
@@ -246,7 +245,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     say(f"train: {data.k} networks{experts} on {len(train_ids)} pairs ({len(val_ids)} validation, "
         f"{len(test_ids)} held out), {info['epochs_run']} epochs in {info['train_seconds']:.2f} s; "
         f"best validation epochs {info['best_epochs']}")
-    note = underfit_note(info["clear_share"])
+    note = underfit_note(info["clear_share"], tp.fit_target)
     if note:
         say(note)
     return {**info, "final_val": final_val}
