@@ -48,8 +48,9 @@ train:
   lr_decay: true       # cosine decay to max_epochs
   experts: 8           # K hierarchies, each on its own one of every pair's valid routes; recall tries them
   expert_levels: 2     # ... each with its own top 2 levels (where routes part); deeper ones shared
-  fit_target: 0.98     # recall must answer this share of the training pairs with a clear path;
-  fit_rounds: 2        # ... if not, up to 2 more schedules from the weights reached (README: Layouts of other kinds)
+  fit_target: 0.99     # recall must answer this share of the training pairs with a clear path;
+  fit_rounds: 2        # ... if not, up to 2 more schedules from the weights reached,
+  fit_pairs: 4400      # ... then `pipeline run all` doubles sample.n_pairs up to this (README: Layouts of other kinds)
   reuse: none          # warm: start from the previous model (and gate) when it has the same shape
   warm_epochs: 30      # ... and train this many epochs (a fifth of max_epochs), the rate decaying from warm_lr
   warm_patience: 10    # ... or stop sooner, after this many epochs without validation gain

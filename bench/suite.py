@@ -15,7 +15,9 @@ workspace gets the project's code, dvc.yaml and the default params.yaml, with
 all` as a user would.  One row per layout: dimension, the depth chosen, the
 ceiling (oracle), raw and repaired collision-free rates, median length ratio,
 the median time to a verified path against RRT + smoothing on the same queries,
-the training time.  The last line is the rows as JSON.
+the training time (the last training's, where the run grew the pairs), the pairs the run
+ended with (more than sample.n_pairs where it grew them: train.fit_pairs) and the whole
+run's seconds.  The last line is the rows as JSON.
 
 ``--keep DIR`` keeps the workspaces; ``--retime DIR`` reruns only the evaluate
 stage in each kept workspace (`pipeline run evaluate --single --force`) with the
@@ -119,7 +121,8 @@ def _finish(name: str, ws: Path, env_file: Path, args: list) -> dict:
             "rrt_us": m["rrt_ms_per_path_median"] * 1e3, "speedup": m["speedup_verified_vs_rrt"],
             "batch_paths_per_s": m["recall_batch_paths_per_s"],
             "train_s": train_s if args[1] == "evaluate" and train_s is not None else m["train_seconds"],
-            "failures": m["failure_reasons"], "pipeline_s": wall}
+            "failures": m["failure_reasons"], "pipeline_s": wall,
+            "pairs": yaml.safe_load((ws / "params.yaml").read_text())["sample"]["n_pairs"]}
 
 
 def _pct(v):
@@ -128,7 +131,7 @@ def _pct(v):
 
 def table(rows) -> str:
     head = ("| layout | dim | depth | queries | oracle | raw | repaired | length ratio | verified us "
-            "(p95) | RRT us | speed-up | batch paths/s | train s | failures |")
+            "(p95) | RRT us | speed-up | batch paths/s | train s | failures | pairs (run s) |")
     out = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         if "error" in r:
@@ -138,7 +141,8 @@ def table(rows) -> str:
         out.append(f"| {r['layout']} | {r['dim']} | {r['depth']} | {r['queries']} | {_pct(r['oracle'])} | "
                    f"{_pct(r['raw'])} | {_pct(r['repaired'])} | {r['length_ratio']:.3f} | "
                    f"{r['verified_us']:.1f} ({r['verified_p95_us']:.0f}) | {r['rrt_us']:.0f} | "
-                   f"x{r['speedup']:.0f} | {r['batch_paths_per_s']:,.0f} | {r['train_s']:.1f} | {why} |")
+                   f"x{r['speedup']:.0f} | {r['batch_paths_per_s']:,.0f} | {r['train_s']:.1f} | {why} | "
+                   f"{r.get('pairs', 0):,} ({r['pipeline_s']:.0f}) |")
     return "\n".join(out)
 
 

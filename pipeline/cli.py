@@ -95,9 +95,23 @@ def run(ctx, target, downstream, single, force, dry, quiet):
     quiet = quiet or ctx.obj["quiet"]
     if quiet:
         _quiet_env()
+    echo = (lambda *a, **k: None) if quiet else click.echo
     d = dagmod.load_dag(Path("."))
-    runner.run(d, target, downstream=downstream, single=single, force=force, dry=dry,
-               verbose=ctx.obj["verbose"], echo=(lambda *a, **k: None) if quiet else click.echo)
+    results = runner.run(d, target, downstream=downstream, single=single, force=force, dry=dry,
+                         verbose=ctx.obj["verbose"], echo=echo)
+    if target != "all" or dry:
+        return
+    from . import grow  # where the networks underfit: more pairs (train.fit_pairs), and again
+
+    while True:
+        with runner.workspace_lock(Path(".")):  # no other run between the verdict and the edit
+            more = grow.decide(Path("."), results)
+            if more is None:
+                return
+            echo(more.message())
+            grow.grow(Path("."), more)
+        results = runner.run(dagmod.load_dag(Path(".")), target, verbose=ctx.obj["verbose"],
+                             echo=echo)
 
 
 @main.command()

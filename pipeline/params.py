@@ -117,13 +117,17 @@ class TrainParams:
     warm_lr: float = spec(0.002, kind=float, lo=1e-7, hi=1.0,
                           doc="with reuse warm: the first learning rate (below lr: Adam's first "
                               "steps at the full rate throw a trained model off its optimum)")
-    fit_target: float = spec(0.98, kind=float, lo=0.0, hi=1.0,
+    fit_target: float = spec(0.99, kind=float, lo=0.0, hi=1.0,
                              doc="the share of training pairs that recall must answer with a "
                                  "collision-free path from the networks; below it they underfit")
     fit_rounds: int = spec(0, kind=int, lo=0, hi=10,
                            doc="below fit_target after the schedule: up to N more schedules of "
                                "max_epochs from the weights reached, at half the rate, while the "
                                "share rises; 0: never (the paper)")
+    fit_pairs: int = spec(0, kind=int, lo=0, hi=10**12,
+                          doc="still below fit_target after the rounds: `pipeline run all` "
+                              "doubles sample.n_pairs in params.yaml, up to this, and runs "
+                              "again; 0: never (the paper)")
 
 
 @dataclass(frozen=True)

@@ -95,8 +95,8 @@ def underfit_note(clear: dict, target: float) -> str | None:
     val = f", {clear['val'] * 100:.1f}% of the validation pairs" if "val" in clear else ""
     return (f"train: warning: recall answers only {share * 100:.1f}% of the training pairs{val} "
             f"with a collision-free path: the networks underfit this layout (wide start and goal "
-            f"regions need more data); more pairs (sample.n_pairs) and epochs "
-            f"(train.max_epochs) raise it, see the README's 'Layouts of other kinds'")
+            f"regions need more data); more pairs raise it (`pipeline run all` doubles "
+            f"sample.n_pairs up to train.fit_pairs), see the README's 'Layouts of other kinds'")
 
 
 def clear_share(model, cfg, env, depth, scale, starts, goals) -> float:
