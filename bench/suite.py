@@ -16,7 +16,7 @@ all` as a user would.  One row per layout: dimension, the depth chosen, the
 ceiling (oracle), raw and repaired collision-free rates, median length ratio,
 the median time to a verified path against RRT + smoothing on the same queries,
 the training time (the last training's, where the run grew the pairs), the pairs the run
-ended with (more than sample.n_pairs where it grew them: train.fit_pairs) and the whole
+ended with (more than sample.n_pairs where it grew them: run.max_pairs) and the whole
 run's seconds.  The last line is the rows as JSON.
 
 ``--keep DIR`` keeps the workspaces; ``--retime DIR`` reruns only the evaluate

@@ -86,32 +86,46 @@ def _dump(obj) -> None:
 @click.option("--single", is_flag=True, help="Run TARGET alone, not its upstream stages.")
 @click.option("--force", is_flag=True, help="Run even stages that are up to date.")
 @click.option("--dry", is_flag=True, help="Print what would run, run nothing.")
+@click.option("--no-grow", is_flag=True,
+              help="all: do not grow sample.n_pairs where the networks underfit (run.max_pairs).")
 @click.option("-q", "--quiet", is_flag=True, help="Print nothing but errors.")
 @click.pass_context
-def run(ctx, target, downstream, single, force, dry, quiet):
-    """Run what is stale: 'all' (default) or one STAGE of dvc.yaml with its upstream stages."""
+def run(ctx, target, downstream, single, force, dry, no_grow, quiet):
+    """Run what is stale: 'all' (default) or one STAGE of dvc.yaml with its upstream stages.
+
+    'all' then grows the pairs where the trained networks underfit them: it doubles
+    sample.n_pairs in params.yaml, at most to run.max_pairs, and runs again."""
     from . import dag as dagmod, runner
 
     quiet = quiet or ctx.obj["quiet"]
     if quiet:
         _quiet_env()
     echo = (lambda *a, **k: None) if quiet else click.echo
-    d = dagmod.load_dag(Path("."))
-    results = runner.run(d, target, downstream=downstream, single=single, force=force, dry=dry,
-                         verbose=ctx.obj["verbose"], echo=echo)
-    if target != "all" or dry:
-        return
-    from . import grow  # where the networks underfit: more pairs (train.fit_pairs), and again
+    root = Path(".")
 
-    while True:
-        with runner.workspace_lock(Path(".")):  # no other run between the verdict and the edit
-            more = grow.decide(Path("."), results)
-            if more is None:
+    def go(**how):
+        return runner.run(dagmod.load_dag(root), target, force=force, verbose=ctx.obj["verbose"],
+                          echo=echo, **how)
+
+    if target != "all" or dry or no_grow:
+        go(downstream=downstream, single=single, dry=dry)
+        return
+    from . import grow
+    from .errors import ParamsError
+
+    dagmod.load_dag(root)  # a project to run (its errors before any lock file is made)
+    with runner.workspace_lock(root):  # held from the first run to the last: no run between
+        results = go(downstream=downstream, single=single)
+        while (more := grow.decide(root, results)) is not None:
+            click.echo(more.message(), err=True)  # params.yaml changes: said even with -q
+            if more.blocked:
                 return
-            echo(more.message())
-            grow.grow(Path("."), more)
-        results = runner.run(dagmod.load_dag(Path(".")), target, verbose=ctx.obj["verbose"],
-                             echo=echo)
+            try:
+                grow.set_n_pairs(root / grow.PARAMS, more.old, more.new)
+            except ParamsError as exc:  # the run itself succeeded: warn, and stop there
+                click.echo(f"warning: {exc}", err=True)
+                return
+            results = go(downstream=downstream, single=single)
 
 
 @main.command()

@@ -5,8 +5,9 @@ path (the card's ``training.clear_share``, after ``train.fit_rounds``), the netw
 underfit the layout: wide start and goal regions among many obstacles.  More epochs on
 the same pairs raise that share and not the rate on fresh queries; more pairs do (README:
 Layouts of other kinds, measured).  So after a complete run, ``pipeline run all`` doubles
-``sample.n_pairs`` in params.yaml, at most to ``train.fit_pairs``, and runs again, until the
-share reaches the target or the pairs the cap (0 or a cap at or below n_pairs: never).
+``sample.n_pairs`` in params.yaml, at most to ``run.max_pairs``, and runs again, until the
+share reaches the target or the pairs the cap (0, or a cap at or below n_pairs: never;
+``pipeline run all --no-grow``: not this time).
 
 The count lives in params.yaml, the file every stage reads, not in some state of the
 runner: dvc.lock records it, ``pipeline diff`` shows it, and ``dvc repro`` or a colleague's
@@ -16,6 +17,8 @@ The line's value changes, its comment is kept and says where the number came fro
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 import re
 from dataclasses import dataclass
@@ -23,14 +26,17 @@ from pathlib import Path
 
 from . import artifacts as art
 from . import paths
-from .errors import ParamsError
+from .env import load_env
+from .errors import ParamsError, PipelineError
 from .inputs import parse_yaml, read_text
-from .params import load_params, parse_params
+from .params import check_sizes, load_params, parse_params
 
 PARAMS = "params.yaml"
+BOM = "\ufeff"
 _SECTION = re.compile(r"^([A-Za-z_][\w-]*)\s*:(.*)$")
 _N_PAIRS = re.compile(r"^(\s+n_pairs\s*:\s*)([^\s#]+)(.*)$")
-GROWN = "grown from {n} by `pipeline run all` (train.fit_pairs)"
+_INDENT = re.compile(r"^(\s+)\S")
+GROWN = "grown from {n} by pipeline run all (run.max_pairs)"
 
 
 @dataclass(frozen=True)
@@ -40,22 +46,27 @@ class Growth:
     share: float
     target: float
     cap: int
+    blocked: str | None = None  # why the pairs cannot grow although the networks underfit
 
     def message(self) -> str:
-        return (f"run all: recall answers {self.share * 100:.1f}% of the training pairs with a "
-                f"clear path (train.fit_target {self.target * 100:g}%): the networks underfit "
-                f"this layout; sample.n_pairs {self.old} -> {self.new} in params.yaml "
-                f"(train.fit_pairs {self.cap}), and the stages run again on the new pairs")
+        why = (f"run all: recall answers {self.share * 100:.1f}% of the training pairs with a "
+               f"clear path (train.fit_target {self.target * 100:g}%): the networks underfit "
+               f"this layout")
+        if self.blocked:
+            return f"{why}; sample.n_pairs stays {self.old}: {self.blocked}"
+        return (f"{why}; sample.n_pairs {self.old} -> {self.new} in params.yaml (run.max_pairs "
+                f"{self.cap}), and the stages run again on the new pairs")
 
 
 def decide(root: Path, results=()) -> Growth | None:
     """The growth the finished run calls for, or None: the share reached the target, the
-    pairs reached ``train.fit_pairs``, or the run used an imported dataset (the pairs are
-    then the colleague's, not ours to redraw)."""
+    pairs reached ``run.max_pairs``, or the run used an imported dataset (the pairs are
+    then the colleague's, not ours to redraw).  A growth whose pairs would not fit in
+    memory comes back ``blocked``, with the reason."""
     if any(r.detail in ("imported", "superseded by import") for r in results):
         return None
     params = load_params(root / PARAMS)
-    n, cap, target = params.sample.n_pairs, params.train.fit_pairs, params.train.fit_target
+    n, cap, target = params.sample.n_pairs, params.run.max_pairs, params.train.fit_target
     if cap <= n:
         return None
     try:
@@ -65,55 +76,82 @@ def decide(root: Path, results=()) -> Growth | None:
         return None  # no model, or one from before the share was measured
     if not isinstance(share, (int, float)) or share != share or share >= target:
         return None
-    return Growth(old=n, new=min(cap, 2 * n), share=float(share), target=target, cap=cap)
+    growth = Growth(old=n, new=min(cap, 2 * n), share=float(share), target=target, cap=cap)
+    bigger = dataclasses.replace(params, sample=dataclasses.replace(params.sample, n_pairs=growth.new))
+    try:
+        check_sizes(bigger, load_env(root / params.env).dimension)
+    except PipelineError as exc:
+        return dataclasses.replace(growth, blocked=str(exc))
+    return growth
 
 
 def set_n_pairs(path: Path, old: int, new: int) -> None:
     """Write ``sample.n_pairs: new`` into the params file at ``path``, changing only that
     line's value (its comment gains where the number came from), or adding the line where
-    the file leaves the key to its default; the result is parsed before it is written."""
+    the file leaves the key to its default.  The result must parse to the same document
+    with that one value changed, or nothing is written (:class:`ParamsError` says so)."""
     def fail(problem: str):
         return ParamsError(f"{path}: {problem}")
 
+    def cannot(why: str):
+        return fail(f"could not set sample.n_pairs to {new} ({why}); set it yourself, or set "
+                    f"run.max_pairs: 0")
+
     text = read_text(path, fail)
+    bom = BOM if text.startswith(BOM) else ""
+    text = text[len(bom):]
+    expected = parse_yaml(text, fail)
+    if not isinstance(expected, dict):
+        raise cannot("the file is not a mapping")
+    expected = copy.deepcopy(expected)
+    sample = expected.get("sample")
+    if sample is None:
+        sample = expected["sample"] = {}
+    if not isinstance(sample, dict):
+        raise cannot("its key 'sample' is not a mapping")
+    sample["n_pairs"] = new
     lines = text.splitlines(keepends=True)
-    section, sample_at, hit = None, None, None
+    newline = "\r\n" if lines and lines[0].endswith("\r\n") else "\n"
+    section, sample_at, indent, hit = None, None, None, None
     for i, line in enumerate(lines):
         m = _SECTION.match(line)
         if m:
             section = m.group(1)
-            rest = m.group(2).split("#", 1)[0].strip()
             if section == "sample":
-                if rest:
-                    raise fail("key 'sample' is written inline; to let `pipeline run all` grow "
-                               f"sample.n_pairs to {new}, write it as a block (one key per "
-                               f"line), or set train.fit_pairs: 0")
+                if m.group(2).split("#", 1)[0].strip():
+                    raise cannot("its key 'sample' is not written as a block, one key per line")
                 sample_at = i
             continue
-        if section == "sample" and _N_PAIRS.match(line):
-            hit = i
+        if section == "sample":
+            if indent is None and (ind := _INDENT.match(line)) and not line.lstrip().startswith("#"):
+                indent = ind.group(1)
+            if _N_PAIRS.match(line):
+                hit = i
+    note = GROWN.format(n=old)
     if hit is not None:
-        m = _N_PAIRS.match(lines[hit].rstrip("\r\n"))
-        end = lines[hit][len(lines[hit].rstrip("\r\n")):]
+        body = lines[hit].rstrip("\r\n")
+        end = lines[hit][len(body):]
+        m = _N_PAIRS.match(body)
         comment = m.group(3)
         if "grown from" not in comment:
-            note = GROWN.format(n=old)
-            comment = (re.sub(r"#\s*", f"# {note}; ", comment, count=1) if "#" in comment
-                       else f"  # {note}")
+            if "#" in comment:
+                head, tail = comment.split("#", 1)
+                comment = f"{head}# {note}" + (f"; {tail.strip()}" if tail.strip() else "")
+            else:
+                comment = f"  # {note}"
         lines[hit] = f"{m.group(1)}{new}{comment}{end}"
     elif sample_at is not None:
-        lines.insert(sample_at + 1, f"  n_pairs: {new}  # {GROWN.format(n=old)}\n")
+        lines.insert(sample_at + 1, f"{indent or '  '}n_pairs: {new}  # {note}{newline}")
     else:
-        if lines and not lines[-1].endswith("\n"):
-            lines[-1] += "\n"
-        lines.append(f"sample:\n  n_pairs: {new}  # {GROWN.format(n=old)}\n")
+        if lines and not lines[-1].endswith(("\n", "\r")):
+            lines[-1] += newline
+        lines.append(f"sample:{newline}  n_pairs: {new}  # {note}{newline}")
     out = "".join(lines)
-    doc = parse_yaml(out, fail)
-    if parse_params(doc, str(path)).sample.n_pairs != new:  # a layout this edit misread
-        raise fail(f"could not set sample.n_pairs to {new} in this file's layout; set it "
-                   f"yourself, or set train.fit_pairs: 0")
-    art.write_bytes(path, out.encode())
-
-
-def grow(root: Path, growth: Growth) -> None:
-    set_n_pairs(root / PARAMS, growth.old, growth.new)
+    try:
+        got = parse_yaml(out, fail)
+    except ParamsError:
+        raise cannot("this file's layout") from None
+    if got != expected:  # the edit changed more than that value: a layout this edit misread
+        raise cannot("this file's layout")
+    parse_params(got, str(path))
+    art.write_bytes(path, (bom + out).encode())

@@ -124,10 +124,6 @@ class TrainParams:
                            doc="below fit_target after the schedule: up to N more schedules of "
                                "max_epochs from the weights reached, at half the rate, while the "
                                "share rises; 0: never (the paper)")
-    fit_pairs: int = spec(0, kind=int, lo=0, hi=10**12,
-                          doc="still below fit_target after the rounds: `pipeline run all` "
-                              "doubles sample.n_pairs in params.yaml, up to this, and runs "
-                              "again; 0: never (the paper)")
 
 
 @dataclass(frozen=True)
@@ -139,6 +135,17 @@ class EvaluateParams:
     plot_paths: int = spec(20, kind=int, lo=0, doc="test paths drawn in the path plot")
     extra_queries: int = spec(0, kind=int, lo=0, hi=1_000_000,
                               doc="fresh query pairs drawn from the regions, beside the test pairs")
+
+
+@dataclass(frozen=True)
+class RunParams:
+    """What `pipeline run all` does beyond running the stale stages; no stage lists it, so
+    changing it never makes a stage stale."""
+
+    max_pairs: int = spec(0, kind=int, lo=0, hi=10**12,
+                          doc="where the trained networks stay below train.fit_target, double "
+                              "sample.n_pairs in params.yaml, up to this, and run again; 0: "
+                              "never (the paper)")
 
 
 @dataclass(frozen=True)
@@ -161,6 +168,7 @@ SECTIONS: dict[str, type] = {
     "midpoints": MidpointParams,
     "train": TrainParams,
     "evaluate": EvaluateParams,
+    "run": RunParams,
     "resources": Resources,
 }
 
@@ -176,6 +184,7 @@ class Params:
     midpoints: MidpointParams
     train: TrainParams
     evaluate: EvaluateParams
+    run: RunParams
     resources: Resources
     raw: dict = field(default_factory=dict, compare=False, repr=False)
 

@@ -101,11 +101,17 @@ def workspace_lock(root: Path):
     message.  Where ``.dvc/`` exists, DVC's own repository lock
     (``.dvc/tmp/lock``, an ``flock`` too, through zc.lockfile) is taken as well,
     so ``pipeline run`` and ``dvc repro`` exclude each other in both directions.
+    Re-entrant within one process: an inner ``with`` on a workspace whose lock the process
+    holds yields the same files and leaves the release to the outer one.
     Stage processes inherit both: while the stage of a killed run is still
     stopping (it gets SIGTERM when its runner dies), the locks are held, and a
     new run waits for it instead of racing it over the stage's files.
     """
     root = Path(root)
+    key = root.resolve()
+    if key in _HELD:  # this process holds it already (`pipeline run all` growing the pairs)
+        yield _HELD[key]
+        return
     check_state_dir(root)
     held = []
     try:
@@ -123,11 +129,16 @@ def workspace_lock(root: Path):
             f.write(str(os.getpid()) if f is not held[0] else
                     f"pid {os.getpid()}, started {time.strftime('%Y-%m-%d %H:%M:%S')}")
             f.flush()
+        _HELD[key] = held
         yield held
     finally:
+        _HELD.pop(key, None)
         for f in held:
             fcntl.flock(f, fcntl.LOCK_UN)
             f.close()
+
+
+_HELD: dict[Path, list] = {}  # the workspaces whose lock this process holds, by resolved root
 
 
 def _stage_env(verbose: bool, force: bool = False) -> dict:

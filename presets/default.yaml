@@ -49,8 +49,7 @@ train:
   experts: 8           # K hierarchies, each on its own one of every pair's valid routes; recall tries them
   expert_levels: 2     # ... each with its own top 2 levels (where routes part); deeper ones shared
   fit_target: 0.99     # recall must answer this share of the training pairs with a clear path;
-  fit_rounds: 2        # ... if not, up to 2 more schedules from the weights reached,
-  fit_pairs: 4400      # ... then `pipeline run all` doubles sample.n_pairs up to this (README: Layouts of other kinds)
+  fit_rounds: 2        # ... if not, up to 2 more schedules from the weights reached, then more pairs (run.max_pairs)
 
 evaluate:
   planner: RRT
@@ -59,6 +58,10 @@ evaluate:
   recall_repeats: 200
   plot_paths: 20
   extra_queries: 0     # fresh query pairs beside the test pairs (bench/suite.py uses 400)
+
+# What `pipeline run all` does beyond the stale stages; no stage depends on these.
+run:
+  max_pairs: 4400      # where the networks still underfit (train.fit_target), double sample.n_pairs up to this and run again
 
 # How to run, not what to compute: no stage depends on these.
 resources:

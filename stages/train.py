@@ -85,18 +85,23 @@ def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, sta
     return gate, acc
 
 
-def underfit_note(clear: dict, target: float) -> str | None:
+def underfit_note(clear: dict, target: float, n_pairs: int, max_pairs: int) -> str | None:
     """The train stage's warning where the networks do not fit their own training pairs
-    (a share below ``target``, train.fit_target): a layout whose recall will mostly need
-    repair, and what to change (README: Layouts of other kinds, measured)."""
+    (a share below ``target``, train.fit_target): a layout whose recall will need repair
+    more often, and what raises it (README: Layouts of other kinds, measured): more pairs,
+    which `pipeline run all` draws itself while n_pairs is below run.max_pairs."""
     share = clear.get("train")
     if share is None or share >= target:
         return None
     val = f", {clear['val'] * 100:.1f}% of the validation pairs" if "val" in clear else ""
+    more = (f"`pipeline run all` doubles sample.n_pairs, up to run.max_pairs ({max_pairs})"
+            if max_pairs > n_pairs else
+            f"raise sample.n_pairs ({n_pairs}) yourself, or run.max_pairs above it for "
+            f"`pipeline run all` to")
     return (f"train: warning: recall answers only {share * 100:.1f}% of the training pairs{val} "
             f"with a collision-free path: the networks underfit this layout (wide start and goal "
-            f"regions need more data); more pairs raise it (`pipeline run all` doubles "
-            f"sample.n_pairs up to train.fit_pairs), see the README's 'Layouts of other kinds'")
+            f"regions need more data); more pairs raise it: {more}; see the README's 'Layouts "
+            f"of other kinds'")
 
 
 def clear_share(model, cfg, env, depth, scale, starts, goals) -> float:
@@ -245,7 +250,8 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     say(f"train: {data.k} networks{experts} on {len(train_ids)} pairs ({len(val_ids)} validation, "
         f"{len(test_ids)} held out), {info['epochs_run']} epochs in {info['train_seconds']:.2f} s; "
         f"best validation epochs {info['best_epochs']}")
-    note = underfit_note(info["clear_share"], tp.fit_target)
+    note = underfit_note(info["clear_share"], tp.fit_target, params.sample.n_pairs,
+                         params.run.max_pairs)
     if note:
         say(note)
     return {**info, "final_val": final_val}

@@ -583,28 +583,29 @@ def test_train_reports_the_share_of_pairs_its_networks_answer_clear(workspace):
 def test_run_all_grows_the_pairs_where_the_networks_underfit(workspace):
     """Where recall answers fewer than train.fit_target of the training pairs after the
     training, `pipeline run all` doubles sample.n_pairs in params.yaml (that line alone
-    changes, its comment says from what) up to train.fit_pairs and runs again on the new
-    pairs; dvc.lock records the new count, and the next run grows no further."""
+    changes, its comment says from what) up to run.max_pairs and runs again on the new
+    pairs, saying so even with -q; dvc.lock records the new count, the next run grows no
+    further, and changing run.max_pairs makes no stage stale."""
+    import pyarrow.parquet as pq
+
     from pipeline import grow
     from pipeline.lockfile import read_lock
 
     rel = workspace.write_env(copy.deepcopy(TINY_2D))
     # two epochs cannot answer every training pair: fit_target 1.0 is not reached
-    workspace.write_params(rel, sample={"n_pairs": 30},
-                           train={"max_epochs": 2, "fit_target": 1.0, "fit_pairs": 60})
+    workspace.write_params(rel, sample={"n_pairs": 30}, train={"max_epochs": 2, "fit_target": 1.0},
+                           run={"max_pairs": 50})
     before = workspace.file("params.yaml").read_text().splitlines()
-    proc = workspace.cli("run", "all", check=True)
-    assert "sample.n_pairs 30 -> 60 in params.yaml (train.fit_pairs 60)" in proc.stdout
+    proc = workspace.cli("run", "all", "-q", check=True)
+    assert "sample.n_pairs 30 -> 50 in params.yaml (run.max_pairs 50)" in proc.stderr  # capped
     after = workspace.file("params.yaml").read_text().splitlines()
     changed = [(a, b) for a, b in zip(before, after) if a != b]
     assert len(before) == len(after) and len(changed) == 1
-    assert changed[0][1] == "  n_pairs: 60  # grown from 30 by `pipeline run all` (train.fit_pairs)"
-    assert workspace.params().sample.n_pairs == 60
-    # the stages ran again on 60 pairs, and the lock says so
-    import pyarrow.parquet as pq
-
-    assert pq.read_table(workspace.file(paths.ENDPOINTS)).num_rows == 60
-    assert read_lock(workspace.path)["sample"]["params"]["params.yaml"]["sample"]["n_pairs"] == 60
+    assert changed[0][1] == "  n_pairs: 50  # grown from 30 by pipeline run all (run.max_pairs)"
+    assert workspace.params().sample.n_pairs == 50
+    # the stages ran again on 50 pairs, and the lock says so
+    assert pq.read_table(workspace.file(paths.ENDPOINTS)).num_rows == 50
+    assert read_lock(workspace.path)["sample"]["params"]["params.yaml"]["sample"]["n_pairs"] == 50
     card = json.loads(workspace.file(paths.MODEL_CARD).read_text())
     split = card["split"]
     mids = pq.read_table(workspace.file(paths.MIDPOINTS), columns=["pair_id"]).column(0)
@@ -612,22 +613,35 @@ def test_run_all_grows_the_pairs_where_the_networks_underfit(workspace):
     assert card["training"]["clear_share"]["train"] < 1.0  # still short: the cap stops it
     assert "the networks underfit this layout" in proc.stderr
     again = workspace.cli("run", "all", check=True)
-    assert "-> " not in again.stdout and "Running stage" not in again.stdout
-    # the verdict reads the card and params as they are
+    assert "->" not in again.stderr and "Running stage" not in again.stdout
+    # the verdict reads the card and params as they are; run.max_pairs is no stage's param
     assert grow.decide(workspace.path) is None  # at the cap
-    workspace.write_params(rel, sample={"n_pairs": 60},
-                           train={"max_epochs": 2, "fit_target": 1.0, "fit_pairs": 200})
+    workspace.write_params(rel, sample={"n_pairs": 50}, train={"max_epochs": 2, "fit_target": 1.0},
+                           run={"max_pairs": 200})
     more = grow.decide(workspace.path)
-    assert (more.old, more.new, more.cap) == (60, 120, 200)
+    assert (more.old, more.new, more.cap, more.blocked) == (50, 100, 200, None)
     assert more.share == card["training"]["clear_share"]["train"]
-    workspace.write_params(rel, sample={"n_pairs": 60},
-                           train={"max_epochs": 2, "fit_target": 0.0, "fit_pairs": 200})
+    from pipeline.runner import StageResult
+
+    assert grow.decide(workspace.path, [StageResult("midpoints", "skipped", detail="imported")]) is None
+    status = workspace.cli("status", "--json")  # exits 1 if any stage were stale
+    assert status.returncode == 0 and json.loads(status.stdout) == {"up_to_date": True, "stale": {}}
+    dry = workspace.cli("run", "all", "--no-grow", check=True)  # up to date, and no growth
+    assert "->" not in dry.stderr and workspace.params().sample.n_pairs == 50
+    workspace.write_params(rel, sample={"n_pairs": 50}, train={"max_epochs": 2, "fit_target": 0.0},
+                           run={"max_pairs": 200})
     assert grow.decide(workspace.path) is None  # the share reaches the target
+    workspace.write_params(rel, sample={"n_pairs": 10**11}, train={"max_epochs": 2, "fit_target": 1.0},
+                           run={"max_pairs": 10**12})
+    huge = grow.decide(workspace.path)  # twice these pairs cannot fit in memory: said, not done
+    assert huge.new == 2 * 10**11 and "lower sample.n_pairs" in huge.blocked
+    assert "sample.n_pairs stays 100000000000" in huge.message()
 
 
 def test_growing_the_pairs_edits_params_files_of_every_shape(tmp_path):
     """set_n_pairs changes the value of sample.n_pairs alone, adds the key where the file
-    leaves it to its default, and refuses a layout it cannot edit line by line."""
+    leaves it to its default (in the block's own indent and line ending), and refuses,
+    leaving the file as it was, a layout it cannot edit line by line."""
     from pipeline.errors import ParamsError
     from pipeline.grow import set_n_pairs
     from pipeline.params import load_params
@@ -638,15 +652,19 @@ def test_growing_the_pairs_edits_params_files_of_every_shape(tmp_path):
     set_n_pairs(p, 100, 200)
     set_n_pairs(p, 200, 400)  # the note keeps the first count
     assert p.read_text() == ("env: e.yaml\nseed: 3\nsample:\n  n_pairs: 400   # grown from 100 by "
-                             "`pipeline run all` (train.fit_pairs); ours\n  max_redraws: 5\n"
+                             "pipeline run all (run.max_pairs); ours\n  max_redraws: 5\n"
                              "train:\n  n_test: 4\n")
-    p.write_text("env: e.yaml\nsample:\n  max_redraws: 5\n")
+    p.write_bytes(b"\xef\xbb\xbfenv: e.yaml\r\nsample:\r\n    max_redraws: 5\r\n")  # BOM, CRLF, 4
     set_n_pairs(p, 1100, 2200)
-    assert load_params(p).sample.n_pairs == 2200 and load_params(p).sample.max_redraws == 5
+    assert p.read_bytes() == (b"\xef\xbb\xbfenv: e.yaml\r\nsample:\r\n    n_pairs: 2200  # grown "
+                              b"from 1100 by pipeline run all (run.max_pairs)\r\n    max_redraws: 5\r\n")
     p.write_text("env: e.yaml\ntrain:\n  n_test: 4")  # no sample section, no final newline
     set_n_pairs(p, 1100, 2200)
     assert load_params(p).sample.n_pairs == 2200 and load_params(p).train.n_test == 4
-    p.write_text(text := "env: e.yaml\nsample: {n_pairs: 100}\n")
-    with pytest.raises(ParamsError, match="written inline"):
-        set_n_pairs(p, 100, 200)
-    assert p.read_text() == text  # untouched
+    for text in ("env: e.yaml\nsample: {n_pairs: 100}\n",  # inline
+                 "env: e.yaml\nsample:\n  n_pairs:\n    100\n",  # the value on the next line
+                 "env: e.yaml\nsample: &s\n  n_pairs: 100\n"):  # an anchor
+        p.write_text(text)
+        with pytest.raises(ParamsError, match="could not set sample.n_pairs to 200"):
+            set_n_pairs(p, 100, 200)
+        assert p.read_text() == text  # untouched
