@@ -63,6 +63,9 @@ class BatchedMLP:
         self.flat, self.grad = self.flat_buf[:n], self.grad_buf[:n]
         self.params = self._views(self.flat)
         self.grads = self._views(self.grad)
+        # each weight's transpose, a view made once (backward's products; a view per step
+        # costs 10 us of dispatch, a fifth of a product)
+        self.weights_t = [w.transpose(1, 2) for w in self.params[0::2]]
         for i, (a, _b) in enumerate(zip(self.sizes, self.sizes[1:])):
             bound = 1.0 / math.sqrt(a)  # torch.nn.Linear's init, per network
             for t in self.params[2 * i:2 * i + 2]:
@@ -87,7 +90,7 @@ class BatchedMLP:
         for i in range(self.n_layers):
             x = torch.baddbmm(self.params[2 * i + 1], x, self.params[2 * i])
             if i < last:
-                x = torch.relu(x)
+                x = torch.relu_(x)  # in place: the product's own fresh output
             if keep:
                 acts.append(x)
         return (x, acts) if keep else x
@@ -100,7 +103,7 @@ class BatchedMLP:
             torch.sum(d, dim=1, keepdim=True, out=self.grads[2 * i + 1])
             if i > 0:
                 d = torch.ops.aten.threshold_backward(
-                    torch.bmm(d, self.params[2 * i].transpose(1, 2)), acts[i], 0.0)  # ReLU's gate
+                    torch.bmm(d, self.weights_t[i]), acts[i], 0.0)  # ReLU's gate
 
     def forward_np(self, x: np.ndarray) -> np.ndarray:
         """Forward on a numpy array (K, B, in) -> (K, B, out), no gradients."""
@@ -744,8 +747,9 @@ def _epochs(x_train, y_train, x_val, y_val, cfg, group, routes=None, val_routes=
             x, y, wb = xp[:, rows], yp[:, rows], wp[:, rows]
             pred, acts = model.forward(x, keep=True)
             err = pred - y
-            train_sum += (wb * err * err).sum(dim=(1, 2)) / n_out
-            model.backward(acts, err * wb * (2.0 / (x.shape[1] * n_out)))  # d(sum of per-net MSE)
+            g = err * wb  # the same bytes as wb * err: one product for the loss and its gradient
+            train_sum += (g * err).sum(dim=(1, 2)) / n_out
+            model.backward(acts, g * (2.0 / (x.shape[1] * n_out)))  # d(sum of per-net MSE)
             lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / total_steps)) if cfg.lr_decay else None
             opt.step(lr)
             step += 1
