@@ -103,9 +103,9 @@ def run(ctx, target, downstream, single, force, dry, no_grow, quiet):
     echo = (lambda *a, **k: None) if quiet else click.echo
     root = Path(".")
 
-    def go(**how):
-        return runner.run(dagmod.load_dag(root), target, force=force, verbose=ctx.obj["verbose"],
-                          echo=echo, **how)
+    def go(dag=None, **how):
+        return runner.run(dag or dagmod.load_dag(root), target, force=force,
+                          verbose=ctx.obj["verbose"], echo=echo, **how)
 
     if target != "all" or dry or no_grow:
         go(downstream=downstream, single=single, dry=dry)
@@ -113,9 +113,9 @@ def run(ctx, target, downstream, single, force, dry, no_grow, quiet):
     from . import grow
     from .errors import ParamsError
 
-    dagmod.load_dag(root)  # a project to run (its errors before any lock file is made)
+    first = dagmod.load_dag(root)  # a project to run (its errors before any lock file is made)
     with runner.workspace_lock(root):  # held from the first run to the last: no run between
-        results = go(downstream=downstream, single=single)
+        results = go(first, downstream=downstream, single=single)
         while (more := grow.decide(root, results)) is not None:
             click.echo(more.message(), err=True)  # params.yaml changes: said even with -q
             if more.blocked:

@@ -17,9 +17,7 @@ The line's value changes, its comment is kept and says where the number came fro
 
 from __future__ import annotations
 
-import copy
 import dataclasses
-import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +27,7 @@ from . import paths
 from .env import load_env
 from .errors import ParamsError, PipelineError
 from .inputs import parse_yaml, read_text
+from .modelcard import read_card
 from .params import check_sizes, load_params, parse_params
 
 PARAMS = "params.yaml"
@@ -70,10 +69,9 @@ def decide(root: Path, results=()) -> Growth | None:
     if cap <= n:
         return None
     try:
-        card = json.loads((root / paths.MODEL_CARD).read_text())
-        share = card["training"]["clear_share"]["train"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None  # no model, or one from before the share was measured
+        share = read_card(root / paths.MODEL_CARD)["training"]["clear_share"]["train"]
+    except (PipelineError, KeyError, TypeError):
+        return None  # no model, a damaged one, or one from before the share was measured
     if not isinstance(share, (int, float)) or share != share or share >= target:
         return None
     growth = Growth(old=n, new=min(cap, 2 * n), share=float(share), target=target, cap=cap)
@@ -103,7 +101,6 @@ def set_n_pairs(path: Path, old: int, new: int) -> None:
     expected = parse_yaml(text, fail)
     if not isinstance(expected, dict):
         raise cannot("the file is not a mapping")
-    expected = copy.deepcopy(expected)
     sample = expected.get("sample")
     if sample is None:
         sample = expected["sample"] = {}
