@@ -87,14 +87,16 @@ def _dump(obj) -> None:
 @click.option("--force", is_flag=True, help="Run even stages that are up to date.")
 @click.option("--dry", is_flag=True, help="Print what would run, run nothing.")
 @click.option("--no-grow", is_flag=True,
-              help="all: do not grow sample.n_pairs where the networks underfit (run.max_pairs).")
+              help="all: do not grow sample.n_pairs or train.hidden_units where the networks "
+                   "underfit (run.max_pairs, run.max_hidden_units).")
 @click.option("-q", "--quiet", is_flag=True, help="Print nothing but errors.")
 @click.pass_context
 def run(ctx, target, downstream, single, force, dry, no_grow, quiet):
     """Run what is stale: 'all' (default) or one STAGE of dvc.yaml with its upstream stages.
 
     'all' then grows the pairs where the trained networks underfit them: it doubles
-    sample.n_pairs in params.yaml, at most to run.max_pairs, and runs again."""
+    sample.n_pairs in params.yaml, at most to run.max_pairs, and runs again; with the
+    pairs at that cap, it doubles train.hidden_units, at most to run.max_hidden_units."""
     from . import dag as dagmod, runner
 
     quiet = quiet or ctx.obj["quiet"]
@@ -121,7 +123,7 @@ def run(ctx, target, downstream, single, force, dry, no_grow, quiet):
             if more.blocked:
                 return
             try:
-                grow.set_n_pairs(root / grow.PARAMS, more.old, more.new)
+                grow.apply(root / grow.PARAMS, more)
             except ParamsError as exc:  # the run itself succeeded: warn, and stop there
                 click.echo(f"warning: {exc}", err=True)
                 return

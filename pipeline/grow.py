@@ -1,4 +1,5 @@
-"""More pairs where the networks underfit: `pipeline run all` grows ``sample.n_pairs``.
+"""More pairs, then wider networks, where the networks underfit: `pipeline run all` grows
+``sample.n_pairs`` and then ``train.hidden_units``.
 
 Where recall answers fewer than ``train.fit_target`` of the training pairs with a clear
 path (the card's ``training.clear_share``, after ``train.fit_rounds``), the networks
@@ -6,13 +7,16 @@ underfit the layout: wide start and goal regions among many obstacles.  More epo
 the same pairs raise that share and not the rate on fresh queries; more pairs do (README:
 Layouts of other kinds, measured).  So after a complete run, ``pipeline run all`` doubles
 ``sample.n_pairs`` in params.yaml, at most to ``run.max_pairs``, and runs again, until the
-share reaches the target or the pairs the cap (0, or a cap at or below n_pairs: never;
-``pipeline run all --no-grow``: not this time).
+share reaches the target or the pairs the cap.  Where the pairs are at the cap and the
+networks still underfit, the networks are too small for the layout: it doubles
+``train.hidden_units``, at most to ``run.max_hidden_units``, and trains again (a cap of 0,
+or one at or below the current value: never; ``pipeline run all --no-grow``: not this
+time).
 
-The count lives in params.yaml, the file every stage reads, not in some state of the
-runner: dvc.lock records it, ``pipeline diff`` shows it, and ``dvc repro`` or a colleague's
-``pipeline run all`` on the committed files reproduces the grown dataset without growing.
-The line's value changes, its comment is kept and says where the number came from.
+The values live in params.yaml, the file every stage reads, not in some state of the
+runner: dvc.lock records them, ``pipeline diff`` shows them, and ``dvc repro`` or a
+colleague's ``pipeline run all`` on the committed files reproduces the grown model without
+growing.  The line's value changes, its comment is kept and says where the number came from.
 """
 
 from __future__ import annotations
@@ -33,9 +37,8 @@ from .params import check_sizes, load_params, parse_params
 PARAMS = "params.yaml"
 BOM = "\ufeff"
 _SECTION = re.compile(r"^([A-Za-z_][\w-]*)\s*:(.*)$")
-_N_PAIRS = re.compile(r"^(\s+n_pairs\s*:\s*)([^\s#]+)(.*)$")
 _INDENT = re.compile(r"^(\s+)\S")
-GROWN = "grown from {n} by pipeline run all (run.max_pairs)"
+GROWN = "grown from {n} by pipeline run all ({cap})"
 
 
 @dataclass(frozen=True)
@@ -46,27 +49,35 @@ class Growth:
     target: float
     cap: int
     blocked: str | None = None  # why the pairs cannot grow although the networks underfit
+    key: str = "sample.n_pairs"  # what grows: the pairs, or (at their cap) the networks' width
+    cap_key: str = "run.max_pairs"
 
     def message(self) -> str:
         why = (f"run all: recall answers {self.share * 100:.1f}% of the training pairs with a "
                f"clear path (train.fit_target {self.target * 100:g}%): the networks underfit "
                f"this layout")
         if self.blocked:
-            return f"{why}; sample.n_pairs stays {self.old}: {self.blocked}"
-        return (f"{why}; sample.n_pairs {self.old} -> {self.new} in params.yaml (run.max_pairs "
+            return f"{why}; {self.key} stays {self.old}: {self.blocked}"
+        if self.key == "train.hidden_units":
+            return (f"{why}, with sample.n_pairs at run.max_pairs; {self.key} {self.old} -> "
+                    f"{self.new} in params.yaml ({self.cap_key} {self.cap}), and the networks "
+                    f"train again, wider")
+        return (f"{why}; {self.key} {self.old} -> {self.new} in params.yaml ({self.cap_key} "
                 f"{self.cap}), and the stages run again on the new pairs")
 
 
 def decide(root: Path, results=()) -> Growth | None:
     """The growth the finished run calls for, or None: the share reached the target, the
-    pairs reached ``run.max_pairs``, or the run used an imported dataset (the pairs are
-    then the colleague's, not ours to redraw).  A growth whose pairs would not fit in
-    memory comes back ``blocked``, with the reason."""
+    pairs reached ``run.max_pairs`` and the width ``run.max_hidden_units``, or the run used
+    an imported dataset (the pairs are then the colleague's, not ours to redraw, nor the
+    model ours to widen).  A growth of the pairs that would not fit in memory comes back
+    ``blocked``, with the reason."""
     if any(r.detail in ("imported", "superseded by import") for r in results):
         return None
     params = load_params(root / PARAMS)
     n, cap, target = params.sample.n_pairs, params.run.max_pairs, params.train.fit_target
-    if cap <= n:
+    width, width_cap = params.train.hidden_units, params.run.max_hidden_units
+    if cap <= n and width_cap <= width:
         return None
     try:
         share = read_card(root / paths.MODEL_CARD)["training"]["clear_share"]["train"]
@@ -74,6 +85,10 @@ def decide(root: Path, results=()) -> Growth | None:
         return None  # no model, a damaged one, or one from before the share was measured
     if not isinstance(share, (int, float)) or share != share or share >= target:
         return None
+    if cap <= n:  # the pairs at their cap: the networks are too small for this layout
+        return Growth(old=width, new=min(width_cap, 2 * width), share=float(share),
+                      target=target, cap=width_cap, key="train.hidden_units",
+                      cap_key="run.max_hidden_units")
     growth = Growth(old=n, new=min(cap, 2 * n), share=float(share), target=target, cap=cap)
     bigger = dataclasses.replace(params, sample=dataclasses.replace(params.sample, n_pairs=growth.new))
     try:
@@ -83,17 +98,31 @@ def decide(root: Path, results=()) -> Growth | None:
     return growth
 
 
+def apply(path: Path, growth: Growth) -> None:
+    """Write the growth's new value into the params file at ``path`` (:func:`set_param`)."""
+    set_param(path, growth.key, growth.old, growth.new, growth.cap_key)
+
+
 def set_n_pairs(path: Path, old: int, new: int) -> None:
-    """Write ``sample.n_pairs: new`` into the params file at ``path``, changing only that
+    """``sample.n_pairs: new`` into the params file at ``path`` (:func:`set_param`)."""
+    set_param(path, "sample.n_pairs", old, new, "run.max_pairs")
+
+
+def set_param(path: Path, key: str, old: int, new: int, cap_key: str) -> None:
+    """Write ``key`` (``section.name``) ``: new`` into the params file at ``path``, changing
+    only that
     line's value (its comment gains where the number came from), or adding the line where
     the file leaves the key to its default.  The result must parse to the same document
     with that one value changed, or nothing is written (:class:`ParamsError` says so)."""
     def fail(problem: str):
         return ParamsError(f"{path}: {problem}")
 
+    name_of, key_of = key.split(".")
+    line_re = re.compile(rf"^(\s+{re.escape(key_of)}\s*:\s*)([^\s#]+)(.*)$")
+
     def cannot(why: str):
-        return fail(f"could not set sample.n_pairs to {new} ({why}); set it yourself, or set "
-                    f"run.max_pairs: 0")
+        return fail(f"could not set {key} to {new} ({why}); set it yourself, or set "
+                    f"{cap_key}: 0")
 
     text = read_text(path, fail)
     bom = BOM if text.startswith(BOM) else ""
@@ -101,34 +130,34 @@ def set_n_pairs(path: Path, old: int, new: int) -> None:
     expected = parse_yaml(text, fail)
     if not isinstance(expected, dict):
         raise cannot("the file is not a mapping")
-    sample = expected.get("sample")
-    if sample is None:
-        sample = expected["sample"] = {}
-    if not isinstance(sample, dict):
-        raise cannot("its key 'sample' is not a mapping")
-    sample["n_pairs"] = new
+    block = expected.get(name_of)
+    if block is None:
+        block = expected[name_of] = {}
+    if not isinstance(block, dict):
+        raise cannot(f"its key '{name_of}' is not a mapping")
+    block[key_of] = new
     lines = text.splitlines(keepends=True)
     newline = "\r\n" if lines and lines[0].endswith("\r\n") else "\n"
-    section, sample_at, indent, hit = None, None, None, None
+    section, block_at, indent, hit = None, None, None, None
     for i, line in enumerate(lines):
         m = _SECTION.match(line)
         if m:
             section = m.group(1)
-            if section == "sample":
+            if section == name_of:
                 if m.group(2).split("#", 1)[0].strip():
-                    raise cannot("its key 'sample' is not written as a block, one key per line")
-                sample_at = i
+                    raise cannot(f"its key '{name_of}' is not written as a block, one key per line")
+                block_at = i
             continue
-        if section == "sample":
+        if section == name_of:
             if indent is None and (ind := _INDENT.match(line)) and not line.lstrip().startswith("#"):
                 indent = ind.group(1)
-            if _N_PAIRS.match(line):
+            if line_re.match(line):
                 hit = i
-    note = GROWN.format(n=old)
+    note = GROWN.format(n=old, cap=cap_key)
     if hit is not None:
         body = lines[hit].rstrip("\r\n")
         end = lines[hit][len(body):]
-        m = _N_PAIRS.match(body)
+        m = line_re.match(body)
         comment = m.group(3)
         if "grown from" not in comment:
             if "#" in comment:
@@ -137,12 +166,12 @@ def set_n_pairs(path: Path, old: int, new: int) -> None:
             else:
                 comment = f"  # {note}"
         lines[hit] = f"{m.group(1)}{new}{comment}{end}"
-    elif sample_at is not None:
-        lines.insert(sample_at + 1, f"{indent or '  '}n_pairs: {new}  # {note}{newline}")
+    elif block_at is not None:
+        lines.insert(block_at + 1, f"{indent or '  '}{key_of}: {new}  # {note}{newline}")
     else:
         if lines and not lines[-1].endswith(("\n", "\r")):
             lines[-1] += newline
-        lines.append(f"sample:{newline}  n_pairs: {new}  # {note}{newline}")
+        lines.append(f"{name_of}:{newline}  {key_of}: {new}  # {note}{newline}")
     out = "".join(lines)
     try:
         got = parse_yaml(out, fail)

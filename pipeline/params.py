@@ -146,6 +146,10 @@ class RunParams:
                           doc="where the trained networks stay below train.fit_target, double "
                               "sample.n_pairs in params.yaml, up to this, and run again; 0: "
                               "never (the paper)")
+    max_hidden_units: int = spec(0, kind=int, lo=0, hi=4096,
+                                 doc="where they still do with sample.n_pairs at max_pairs, double "
+                                     "train.hidden_units in params.yaml, up to this, and train "
+                                     "again; 0: never (the paper)")
 
 
 @dataclass(frozen=True)

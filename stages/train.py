@@ -85,23 +85,30 @@ def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, sta
     return gate, acc
 
 
-def underfit_note(clear: dict, target: float, n_pairs: int, max_pairs: int) -> str | None:
+def underfit_note(clear: dict, target: float, n_pairs: int, max_pairs: int, units: int = 0,
+                  max_units: int = 0) -> str | None:
     """The train stage's warning where the networks do not fit their own training pairs
     (a share below ``target``, train.fit_target): a layout whose recall will need repair
     more often, and what raises it (README: Layouts of other kinds, measured): more pairs,
-    which `pipeline run all` draws itself while n_pairs is below run.max_pairs."""
+    which `pipeline run all` draws itself while n_pairs is below run.max_pairs, then wider
+    networks, which it makes itself while hidden_units is below run.max_hidden_units."""
     share = clear.get("train")
     if share is None or share >= target:
         return None
     val = f", {clear['val'] * 100:.1f}% of the validation pairs" if "val" in clear else ""
-    more = (f"`pipeline run all` doubles sample.n_pairs, up to run.max_pairs ({max_pairs})"
-            if max_pairs > n_pairs else
-            f"raise sample.n_pairs ({n_pairs}) yourself, or run.max_pairs above it for "
-            f"`pipeline run all` to")
+    if max_pairs > n_pairs:
+        more = (f"more pairs raise it: `pipeline run all` doubles sample.n_pairs, up to "
+                f"run.max_pairs ({max_pairs})")
+    elif max_units > units:
+        more = (f"with the pairs at run.max_pairs, wider networks may: `pipeline run all` "
+                f"doubles train.hidden_units, up to run.max_hidden_units ({max_units})")
+    else:
+        more = (f"more pairs raise it: raise sample.n_pairs ({n_pairs}) yourself, or "
+                f"run.max_pairs above it for `pipeline run all` to, or train.hidden_units "
+                f"({units}) or run.max_hidden_units")
     return (f"train: warning: recall answers only {share * 100:.1f}% of the training pairs{val} "
             f"with a collision-free path: the networks underfit this layout (wide start and goal "
-            f"regions need more data); more pairs raise it: {more}; see the README's 'Layouts "
-            f"of other kinds'")
+            f"regions need more data); {more}; see the README's 'Layouts of other kinds'")
 
 
 def clear_share(model, cfg, env, depth, scale, starts, goals) -> float:
@@ -251,7 +258,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         f"{len(test_ids)} held out), {info['epochs_run']} epochs in {info['train_seconds']:.2f} s; "
         f"best validation epochs {info['best_epochs']}")
     note = underfit_note(info["clear_share"], tp.fit_target, params.sample.n_pairs,
-                         params.run.max_pairs)
+                         params.run.max_pairs, tp.hidden_units, params.run.max_hidden_units)
     if note:
         say(note)
     return {**info, "final_val": final_val}

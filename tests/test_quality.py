@@ -638,6 +638,46 @@ def test_run_all_grows_the_pairs_where_the_networks_underfit(workspace):
     assert "sample.n_pairs stays 100000000000" in huge.message()
 
 
+def test_run_all_widens_the_networks_where_more_pairs_are_not_allowed(workspace):
+    """With sample.n_pairs at run.max_pairs and the networks still below train.fit_target,
+    `pipeline run all` doubles train.hidden_units in params.yaml (that line alone), up to
+    run.max_hidden_units, and trains again without planning again; the card has the new
+    width, the next run grows nothing, and the pairs grow first where they still may."""
+    from pipeline import grow
+
+    rel = workspace.write_env(copy.deepcopy(TINY_2D))
+    train = {"max_epochs": 2, "fit_target": 1.0, "hidden_units": 6}
+    workspace.write_params(rel, sample={"n_pairs": 30}, train=train,
+                           run={"max_pairs": 30, "max_hidden_units": 12})
+    before = workspace.file("params.yaml").read_text().splitlines()
+    proc = workspace.cli("run", "all", check=True)
+    assert ("train.hidden_units 6 -> 12 in params.yaml (run.max_hidden_units 12), and the "
+            "networks train again, wider") in proc.stderr
+    after = workspace.file("params.yaml").read_text().splitlines()
+    changed = [(a, b) for a, b in zip(before, after) if a != b]
+    assert len(before) == len(after) and len(changed) == 1
+    assert changed[0][1] == ("  hidden_units: 12  # grown from 6 by pipeline run all "
+                             "(run.max_hidden_units)")
+    runs = [ln.split("'")[1] for ln in proc.stdout.splitlines() if ln.startswith("Running stage")]
+    assert runs[-2:] == ["train", "evaluate"] and runs.count("plan") == 1  # not planned again
+    card = json.loads(workspace.file(paths.MODEL_CARD).read_text())
+    assert card["architecture"]["hidden_units"] == 12
+    assert card["training"]["clear_share"]["train"] < 1.0  # still short: the cap stops it
+    again = workspace.cli("run", "all", check=True)
+    assert "->" not in again.stderr and "Running stage" not in again.stdout
+    assert grow.decide(workspace.path) is None  # both at their caps
+    # the pairs first, while they may grow; then the width
+    workspace.write_params(rel, sample={"n_pairs": 30}, train={**train, "hidden_units": 12},
+                           run={"max_pairs": 60, "max_hidden_units": 48})
+    more = grow.decide(workspace.path)
+    assert (more.key, more.old, more.new) == ("sample.n_pairs", 30, 60)
+    workspace.write_params(rel, sample={"n_pairs": 60}, train={**train, "hidden_units": 12},
+                           run={"max_pairs": 60, "max_hidden_units": 48})
+    more = grow.decide(workspace.path)
+    assert (more.key, more.old, more.new, more.cap) == ("train.hidden_units", 12, 24, 48)
+    assert more.cap_key == "run.max_hidden_units" and more.blocked is None
+
+
 def test_growing_the_pairs_edits_params_files_of_every_shape(tmp_path):
     """set_n_pairs changes the value of sample.n_pairs alone, adds the key where the file
     leaves it to its default (in the block's own indent and line ending), and refuses,
@@ -668,3 +708,16 @@ def test_growing_the_pairs_edits_params_files_of_every_shape(tmp_path):
         with pytest.raises(ParamsError, match="could not set sample.n_pairs to 200"):
             set_n_pairs(p, 100, 200)
         assert p.read_text() == text  # untouched
+    # the width, the same way: its line alone, in its own section
+    from pipeline.grow import set_param
+
+    p.write_text("env: e.yaml\nsample:\n  n_pairs: 100\ntrain:\n  hidden_units: 30  # ours\n"
+                 "  n_test: 4\n")
+    set_param(p, "train.hidden_units", 30, 60, "run.max_hidden_units")
+    assert p.read_text() == ("env: e.yaml\nsample:\n  n_pairs: 100\ntrain:\n  hidden_units: 60  "
+                             "# grown from 30 by pipeline run all (run.max_hidden_units); ours\n"
+                             "  n_test: 4\n")
+    with pytest.raises(ParamsError, match="could not set train.hidden_units to 60 .*"
+                                          "run.max_hidden_units: 0"):
+        p.write_text("env: e.yaml\ntrain: {hidden_units: 30}\n")
+        set_param(p, "train.hidden_units", 30, 60, "run.max_hidden_units")
