@@ -62,6 +62,7 @@ evaluate:
 # What `pipeline run all` does beyond the stale stages; no stage depends on these.
 run:
   max_pairs: 4400      # where the networks still underfit (train.fit_target), double sample.n_pairs up to this and run again
+  max_hidden_units: 60 # ... and where they still do at max_pairs, double train.hidden_units up to this and train again
 
 # How to run, not what to compute: no stage depends on these.
 resources:
