@@ -107,6 +107,7 @@ def _finish(name: str, ws: Path, env_file: Path, args: list) -> dict:
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=ws,
                           capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    (ws / "run.log").write_text(proc.stdout + proc.stderr)  # what the run said (--keep keeps it)
     if proc.returncode != 0:
         return {"layout": name, "error": proc.stderr.strip().splitlines()[-1:]}
     m = {**json.loads((ws / "metrics" / "evaluate.json").read_text()),  # the results
