@@ -45,7 +45,7 @@ TINY_PARAMS = {
     "plan": {"restarts": 2, "chunk_size": 8, "max_checks": 5000},
     "midpoints": {"depth": 2},
     "train": {"n_test": 8, "max_epochs": 15, "batch_size": 8, "fit_rounds": 0},
-    "run": {"max_pairs": 0},
+    "run": {"max_pairs": 0, "max_hidden_units": 0},
     "evaluate": {"recall_repeats": 10, "plot_paths": 5},
     "resources": {"n_jobs": 2},
 }
