@@ -49,7 +49,7 @@ train:
   experts: 8           # K hierarchies, each on its own one of every pair's valid routes; recall tries them
   expert_levels: 2     # ... each with its own top 2 levels (where routes part); deeper ones shared
   fit_target: 0.99     # recall must answer this share of the training pairs with a clear path;
-  fit_rounds: 2        # ... if not, up to 2 more schedules from the weights reached, then more pairs (run.max_pairs)
+  fit_rounds: 2        # ... if not, up to 2 more schedules from the weights reached, then more pairs (run.max_pairs), then wider networks
   reuse: none          # warm: start from the previous model (and gate) when it has the same shape
   warm_epochs: 30      # ... and train this many epochs (a fifth of max_epochs), the rate decaying from warm_lr
   warm_patience: 10    # ... or stop sooner, after this many epochs without validation gain

@@ -51,6 +51,8 @@ class Growth:
     blocked: str | None = None  # why the pairs cannot grow although the networks underfit
     key: str = "sample.n_pairs"  # what grows: the pairs, or (at their cap) the networks' width
     cap_key: str = "run.max_pairs"
+    pairs: int = 0  # with the width: the pairs, which grow no further, and their cap
+    pairs_cap: int = 0
 
     def message(self) -> str:
         why = (f"run all: recall answers {self.share * 100:.1f}% of the training pairs with a "
@@ -59,9 +61,9 @@ class Growth:
         if self.blocked:
             return f"{why}; {self.key} stays {self.old}: {self.blocked}"
         if self.key == "train.hidden_units":
-            return (f"{why}, with sample.n_pairs at run.max_pairs; {self.key} {self.old} -> "
-                    f"{self.new} in params.yaml ({self.cap_key} {self.cap}), and the networks "
-                    f"train again, wider")
+            return (f"{why}, and sample.n_pairs {self.pairs} grows no further (run.max_pairs "
+                    f"{self.pairs_cap}); {self.key} {self.old} -> {self.new} in params.yaml "
+                    f"({self.cap_key} {self.cap}), and the networks train again, wider")
         return (f"{why}; {self.key} {self.old} -> {self.new} in params.yaml ({self.cap_key} "
                 f"{self.cap}), and the stages run again on the new pairs")
 
@@ -88,7 +90,7 @@ def decide(root: Path, results=()) -> Growth | None:
     if cap <= n:  # the pairs at their cap: the networks are too small for this layout
         return Growth(old=width, new=min(width_cap, 2 * width), share=float(share),
                       target=target, cap=width_cap, key="train.hidden_units",
-                      cap_key="run.max_hidden_units")
+                      cap_key="run.max_hidden_units", pairs=n, pairs_cap=cap)
     growth = Growth(old=n, new=min(cap, 2 * n), share=float(share), target=target, cap=cap)
     bigger = dataclasses.replace(params, sample=dataclasses.replace(params.sample, n_pairs=growth.new))
     try:
@@ -122,7 +124,7 @@ def set_param(path: Path, key: str, old: int, new: int, cap_key: str) -> None:
 
     def cannot(why: str):
         return fail(f"could not set {key} to {new} ({why}); set it yourself, or set "
-                    f"{cap_key}: 0")
+                    f"{cap_key}: 0 (or run with --no-grow)")
 
     text = read_text(path, fail)
     bom = BOM if text.startswith(BOM) else ""

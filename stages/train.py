@@ -100,12 +100,13 @@ def underfit_note(clear: dict, target: float, n_pairs: int, max_pairs: int, unit
         more = (f"more pairs raise it: `pipeline run all` doubles sample.n_pairs, up to "
                 f"run.max_pairs ({max_pairs})")
     elif max_units > units:
-        more = (f"with the pairs at run.max_pairs, wider networks may: `pipeline run all` "
-                f"doubles train.hidden_units, up to run.max_hidden_units ({max_units})")
+        more = (f"wider networks may raise it: sample.n_pairs ({n_pairs}) grows no further "
+                f"(run.max_pairs {max_pairs}), so `pipeline run all` doubles train.hidden_units, "
+                f"up to run.max_hidden_units ({max_units})")
     else:
-        more = (f"more pairs raise it: raise sample.n_pairs ({n_pairs}) yourself, or "
-                f"run.max_pairs above it for `pipeline run all` to, or train.hidden_units "
-                f"({units}) or run.max_hidden_units")
+        more = (f"more pairs or wider networks may raise it: raise sample.n_pairs ({n_pairs}) "
+                f"or train.hidden_units ({units}) yourself, or run.max_pairs or "
+                f"run.max_hidden_units above them for `pipeline run all` to")
     return (f"train: warning: recall answers only {share * 100:.1f}% of the training pairs{val} "
             f"with a collision-free path: the networks underfit this layout (wide start and goal "
             f"regions need more data); {more}; see the README's 'Layouts of other kinds'")

@@ -676,6 +676,12 @@ def test_run_all_widens_the_networks_where_more_pairs_are_not_allowed(workspace)
     more = grow.decide(workspace.path)
     assert (more.key, more.old, more.new, more.cap) == ("train.hidden_units", 12, 24, 48)
     assert more.cap_key == "run.max_hidden_units" and more.blocked is None
+    assert "sample.n_pairs 60 grows no further (run.max_pairs 60)" in more.message()
+    workspace.write_params(rel, sample={"n_pairs": 60}, train={**train, "hidden_units": 12},
+                           run={"max_pairs": 0, "max_hidden_units": 48})  # pairs never grow
+    more = grow.decide(workspace.path)
+    assert (more.key, more.new) == ("train.hidden_units", 24)
+    assert "sample.n_pairs 60 grows no further (run.max_pairs 0)" in more.message()
 
 
 def test_growing_the_pairs_edits_params_files_of_every_shape(tmp_path):
@@ -717,7 +723,30 @@ def test_growing_the_pairs_edits_params_files_of_every_shape(tmp_path):
     assert p.read_text() == ("env: e.yaml\nsample:\n  n_pairs: 100\ntrain:\n  hidden_units: 60  "
                              "# grown from 30 by pipeline run all (run.max_hidden_units); ours\n"
                              "  n_test: 4\n")
+    p.write_text("env: e.yaml\ntrain: {hidden_units: 30}\n")
     with pytest.raises(ParamsError, match="could not set train.hidden_units to 60 .*"
                                           "run.max_hidden_units: 0"):
-        p.write_text("env: e.yaml\ntrain: {hidden_units: 30}\n")
         set_param(p, "train.hidden_units", 30, 60, "run.max_hidden_units")
+    assert p.read_text() == "env: e.yaml\ntrain: {hidden_units: 30}\n"  # untouched
+    p.write_text("env: e.yaml\ntrain:\n  n_test: 4\n")  # the width left to its default
+    set_param(p, "train.hidden_units", 30, 60, "run.max_hidden_units")
+    assert load_params(p).train.hidden_units == 60 and load_params(p).train.n_test == 4
+
+
+def test_the_underfit_warning_names_the_growth_that_comes():
+    """The train stage's warning says what `pipeline run all` will grow (the pairs while
+    they may, then the width), or, with both at their caps, what the user can raise."""
+    from stages.train import underfit_note
+
+    clear = {"train": 0.95, "val": 0.9}
+    assert underfit_note({"train": 0.995}, 0.99, 1100, 4400, 30, 60) is None
+    pairs = underfit_note(clear, 0.99, 1100, 4400, 30, 60)
+    assert "95.0% of the training pairs, 90.0% of the validation pairs" in pairs
+    assert "`pipeline run all` doubles sample.n_pairs, up to run.max_pairs (4400)" in pairs
+    width = underfit_note(clear, 0.99, 4400, 4400, 30, 60)
+    assert ("sample.n_pairs (4400) grows no further (run.max_pairs 4400), so `pipeline run all` "
+            "doubles train.hidden_units, up to run.max_hidden_units (60)") in width
+    off = underfit_note(clear, 0.99, 1100, 0, 30, 0)  # no growth at all
+    assert ("raise sample.n_pairs (1100) or train.hidden_units (30) yourself, or run.max_pairs "
+            "or run.max_hidden_units above them") in off
+    assert "doubles" not in off
