@@ -85,6 +85,7 @@ def make_base(base: Path, pairs: int) -> float:
     params["plan"]["reuse"] = "valid"
     params["train"]["reuse"] = "warm"
     params["evaluate"]["recall_repeats"] = 20  # a timing figure's rounds: a fixed cost, not quality
+    params["run"] = {"max_pairs": 0, "max_hidden_units": 0}  # one run per edit: no growth
     (base / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     return _cli(base, "run", "all")
 
