@@ -112,9 +112,8 @@ def set_n_pairs(path: Path, old: int, new: int) -> None:
 
 def set_param(path: Path, key: str, old: int, new: int, cap_key: str) -> None:
     """Write ``key`` (``section.name``) ``: new`` into the params file at ``path``, changing
-    only that
-    line's value (its comment gains where the number came from), or adding the line where
-    the file leaves the key to its default.  The result must parse to the same document
+    only that line's value (its comment gains where the number came from, ``cap_key``), or
+    adding the line where the file leaves the key to its default.  The result must parse to the same document
     with that one value changed, or nothing is written (:class:`ParamsError` says so)."""
     def fail(problem: str):
         return ParamsError(f"{path}: {problem}")
