@@ -15,9 +15,9 @@ workspace gets the project's code, dvc.yaml and the default params.yaml, with
 all` as a user would.  One row per layout: dimension, the depth chosen, the
 ceiling (oracle), raw and repaired collision-free rates, median length ratio,
 the median time to a verified path against RRT + smoothing on the same queries,
-the training time (the last training's, where the run grew the pairs), the pairs the run
-ended with (more than sample.n_pairs where it grew them: run.max_pairs) and the whole
-run's seconds.  The last line is the rows as JSON.
+the training time (the last training's, where the run grew the pairs or the width), the
+pairs and hidden units the run ended with (more than sample.n_pairs and train.hidden_units
+where it grew them: run.max_pairs, run.max_hidden_units) and the whole run's seconds.  The last line is the rows as JSON.
 
 ``--keep DIR`` keeps the workspaces; ``--retime DIR`` reruns only the evaluate
 stage in each kept workspace (`pipeline run evaluate --single --force`) with the
@@ -115,6 +115,7 @@ def _finish(name: str, ws: Path, env_file: Path, args: list) -> dict:
     import yaml
 
     dim = yaml.safe_load(env_file.read_text())["dimension"]
+    params = yaml.safe_load((ws / "params.yaml").read_text())  # as the run left them (grown or not)
     return {"layout": name, "dim": dim, "depth": m["depth"], "queries": m["n_queries"],
             "oracle": m["oracle_collision_free_rate"], "raw": m["collision_free_rate"],
             "repaired": m["collision_free_rate_repaired"], "length_ratio": m["path_length_ratio_median"],
@@ -123,7 +124,7 @@ def _finish(name: str, ws: Path, env_file: Path, args: list) -> dict:
             "batch_paths_per_s": m["recall_batch_paths_per_s"],
             "train_s": train_s if args[1] == "evaluate" and train_s is not None else m["train_seconds"],
             "failures": m["failure_reasons"], "pipeline_s": wall,
-            "pairs": yaml.safe_load((ws / "params.yaml").read_text())["sample"]["n_pairs"]}
+            "pairs": params["sample"]["n_pairs"], "hidden_units": params["train"]["hidden_units"]}
 
 
 def _pct(v):
@@ -132,7 +133,7 @@ def _pct(v):
 
 def table(rows) -> str:
     head = ("| layout | dim | depth | queries | oracle | raw | repaired | length ratio | verified us "
-            "(p95) | RRT us | speed-up | batch paths/s | train s | failures | pairs (run s) |")
+            "(p95) | RRT us | speed-up | batch paths/s | train s | failures | pairs, units (run s) |")
     out = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         if "error" in r:
@@ -143,7 +144,7 @@ def table(rows) -> str:
                    f"{_pct(r['raw'])} | {_pct(r['repaired'])} | {r['length_ratio']:.3f} | "
                    f"{r['verified_us']:.1f} ({r['verified_p95_us']:.0f}) | {r['rrt_us']:.0f} | "
                    f"x{r['speedup']:.0f} | {r['batch_paths_per_s']:,.0f} | {r['train_s']:.1f} | {why} | "
-                   f"{r.get('pairs', 0):,} ({r['pipeline_s']:.0f}) |")
+                   f"{r.get('pairs', 0):,}, {r.get('hidden_units', '?')} ({r['pipeline_s']:.0f}) |")
     return "\n".join(out)
 
 
@@ -188,6 +189,13 @@ def main() -> None:
             rows.append(run_case(name, env_file, base, args.extra, retime=bool(args.retime),
                                  retrain=bool(args.retrain), code=code))
             print(f"{name}: done in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+        if (args.retime or args.retrain) and not rows:  # e.g. a held-out suite's DIR without --seed
+            kept = sorted(p.name for p in base.iterdir()
+                          if not p.name.startswith(".") and (p / "dvc.yaml").is_file())
+            ap.error(f"no kept workspace in {base} is one of the layouts asked for "
+                     f"({', '.join(n for n, _ in cases if not args.only or n in args.only)}); "
+                     f"it holds {', '.join(kept) or 'none'}: pass the --seed, --env or --only "
+                     f"of the run that kept them")
     text = table(rows)
     print(text)
     out = ROOT / args.out
