@@ -120,12 +120,30 @@ def drop_imports(root: Path, stages) -> list[str]:
     return dropped
 
 
+RERUN_ADVICE = ": rerun the stage that makes it"
+
+
+def _shared_file_problem(exc: ArtifactError) -> str:
+    """A read failure of a file given to `pipeline import`, with advice about that file (it
+    came from someone else: no stage here makes it) instead of the readers' "rerun the stage"."""
+    text = str(exc)
+    if text.endswith(RERUN_ADVICE):
+        text = text[:-len(RERUN_ADVICE)]
+    return (f"{text}; ask for the file again (a whole copy of a dataset this pipeline "
+            f"wrote), or import another")
+
+
 def import_dataset(dag: Dag, src: Path, env) -> str:
     from . import artifacts as art
     from .validate import validate
 
     src = Path(src)
-    meta = art.read_metadata(src)
+    if not src.is_file():
+        raise ArtifactError(f"{src}: no such file to import")
+    try:
+        meta = art.read_metadata(src)
+    except ArtifactError as exc:  # a reader's advice is to rerun a stage: not this file's case
+        raise ArtifactError(_shared_file_problem(exc)) from None
     art.check_metadata(src, meta, None, env)
     stage = meta.get("stage")
     if stage not in dag.stages:
@@ -139,7 +157,10 @@ def import_dataset(dag: Dag, src: Path, env) -> str:
                             f"not its whole output; importing it would leave the others stale or "
                             f"missing while `pipeline status` says up to date. Import the datasets "
                             f"of the dataset stages (endpoints, paths, midpoints)")
-    table, _ = art.read_table(src, meta.get("kind"), env)  # the whole file must read
+    try:
+        table, _ = art.read_table(src, meta.get("kind"), env)  # the whole file must read
+    except ArtifactError as exc:
+        raise ArtifactError(_shared_file_problem(exc)) from None
     validate(src, table, meta.get("kind"), env.dimension, meta)  # what the stage's writer ensures
     del table
     target = cached[0]

@@ -291,6 +291,22 @@ def test_import_refuses_bad_data_naming_column_and_row(ws, tmp_path, case):
     assert snapshot(ws) == before
 
 
+def test_import_of_a_missing_or_damaged_file_speaks_of_the_file_given(ws, tmp_path):
+    """A file given to `pipeline import` came from someone else: the advice is to get it again,
+    never to rerun the stage that makes it (which would not make that file)."""
+    before = snapshot(ws)
+    missing = ws.cli("import", str(tmp_path / "nosuch.parquet"))
+    assert_clean_failure(missing, 6, "nosuch.parquet: no such file to import")
+    whole = ws.file(paths.MIDPOINTS).read_bytes()
+    for name, data in (("cut.parquet", whole[: len(whole) // 2]),  # a copy cut short
+                       ("page.parquet", b"<html>Not Found</html>\n")):  # a download that failed
+        (tmp_path / name).write_bytes(data)
+        proc = ws.cli("import", str(tmp_path / name))
+        assert_clean_failure(proc, 6, name, "ask for the file again")
+        assert "rerun the stage" not in proc.stderr
+    assert snapshot(ws) == before
+
+
 def test_import_of_a_file_without_alternative_routes(ws, tmp_path):
     """Midpoint files from before the alt_* columns still import, and train on them."""
     old = _rewrite(ws.file(paths.MIDPOINTS), tmp_path / "old.parquet",
