@@ -141,8 +141,12 @@ def status(ctx, as_json, quiet):
     `dvc status -q`), so a script or CI job can gate on it.
     """
     from . import dag as dagmod, runner
+    from .params import load_params
 
     d = dagmod.load_dag(Path("."))
+    # a value `pipeline run` would refuse (exit 4) is no "up to date": say so first, as for
+    # a params.yaml that is missing or not YAML (also in sections no stage lists, e.g. run:)
+    load_params(d.root / dagmod.PARAMS_FILE)
     stale = [s for s in runner.status(d) if s.stale]
     if as_json:
         _dump({"up_to_date": not stale, "stale": {s.name: s.reasons for s in stale}})

@@ -8,6 +8,7 @@ import re
 import subprocess
 import sys
 
+import yaml
 from conftest import PIPELINE, ROOT
 
 STAGES = ["sample", "plan", "filter", "smooth", "midpoints", "train", "evaluate"]
@@ -55,3 +56,24 @@ def test_the_readme_dag_example_is_the_real_output():
     real = subprocess.run([sys.executable, "-m", "pipeline.cli", "dag"], cwd=ROOT, capture_output=True,
                           text=True, check=True).stdout
     assert block == real
+
+
+def test_status_refuses_a_value_that_run_would_refuse(ws2d):
+    """`pipeline status` as a CI gate: a params.yaml that `pipeline run` refuses (exit 4) is not
+    "up to date", also where no stage lists the key (run:), and the error names the key."""
+    ws2d.cli("run", "sample", check=True)
+    good = ws2d.file("params.yaml").read_text()
+    for section, key, bad in (("run", "max_pairs", -1), ("sample", "n_pairs", "many")):
+        doc = yaml.safe_load(good)
+        doc.setdefault(section, {})[key] = bad
+        ws2d.file("params.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+        for args in (("status",), ("status", "--json"), ("status", "-q")):
+            st = ws2d.cli(*args)
+            assert st.returncode == 4, (args, st)
+            assert f"key '{section}.{key}'" in st.stderr and "Traceback" not in st.stderr
+            assert "up to date" not in st.stdout
+        ran = ws2d.cli("run", "sample")
+        assert ran.returncode == 4 and f"key '{section}.{key}'" in ran.stderr
+    ws2d.file("params.yaml").write_text(good)
+    st = ws2d.cli("status")  # valid again: only what is stale (sample ran, plan never did)
+    assert st.returncode == 1 and st.stdout.startswith("plan:"), st
