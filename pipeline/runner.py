@@ -5,8 +5,10 @@ Planning (which stages, in which order) lives in :mod:`pipeline.dag`; this
 module owns execution: the workspace lock, force, the skipping of everything
 downstream of a failed stage, and the cache.  Each stage's ``cmd`` runs in a
 shell at the project root, as DVC runs it, with ``python`` resolving to this
-interpreter.  A stage's lock entry is written only after it succeeds, so a
-killed or failed stage stays stale and reruns next time.
+interpreter; a ``cmd`` that is exactly ``python -m MODULE`` (every shipped stage)
+runs the same module in an interpreter started when the stage before it started,
+its imports done by then (:class:`Ahead`).  A stage's lock entry is written only
+after it succeeds, so a killed or failed stage stays stale and reruns next time.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ import contextlib
 import fcntl
 import json
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -153,18 +157,23 @@ def _stage_env(verbose: bool, force: bool = False) -> dict:
 
 
 def run_stage_cmd(dag: Dag, name: str, verbose: bool = False, lock_fds: tuple = (),
-                  force: bool = False) -> float:
+                  force: bool = False, ahead: "Ahead | None" = None) -> float:
     """Run one stage's command; raise StageFailed on a non-zero exit.
 
     The stage gets SIGTERM from the kernel if this process dies (even by
     SIGKILL), holds the workspace locks too (``lock_fds``), and is waited for on
-    an interrupt: this process never exits while its stage still runs.
+    an interrupt: this process never exits while its stage still runs.  ``ahead``:
+    the stage's interpreter, started (and its imports done) while the stage before
+    it ran; it runs the same command's module, or, if it is gone, the command runs
+    as always.
     """
     st = dag.stages[name]
     t0 = time.monotonic()
-    proc = subprocess.Popen(st.cmd, shell=True, cwd=dag.root, env=_stage_env(verbose, force),
-                            preexec_fn=child_dies_with_us(signal.SIGTERM),
-                            pass_fds=tuple(lock_fds))
+    proc = ahead.go() if ahead is not None else None
+    if proc is None:
+        proc = subprocess.Popen(st.cmd, shell=True, cwd=dag.root, env=_stage_env(verbose, force),
+                                preexec_fn=child_dies_with_us(signal.SIGTERM),
+                                pass_fds=tuple(lock_fds))
     try:
         rc = proc.wait()
     except KeyboardInterrupt as exc:  # Ctrl-C (the stage got it too), SIGTERM, SIGHUP
@@ -181,6 +190,79 @@ def run_stage_cmd(dag: Dag, name: str, verbose: bool = False, lock_fds: tuple = 
             exc.exit_code = rc  # a bad environment, params or artefact keeps its own exit code
         raise exc
     return time.monotonic() - t0
+
+
+_MODULE_CMD = re.compile(r"python3? -m ([A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*)")
+
+
+class Ahead:
+    """The next stage's interpreter, started when a stage starts: ``python -m
+    pipeline.launch`` imports the stage's module (numpy, pyarrow, numba, OMPL, torch:
+    0.3 to 3 s per stage, most of all the train stage's torch) while the stage before
+    it runs, and waits; :meth:`go` lets it run the module as ``python -m MODULE``,
+    :meth:`close` ends it unused (the stage turned out up to date, restored, or a
+    stage before it failed).  Only for a ``cmd`` that is exactly ``python -m MODULE``
+    (every shipped stage); any other command runs as written, in a shell, when its
+    turn comes.  ``PIPELINE_AHEAD=0`` turns it off (bench/stage_start.py compares).
+    """
+
+    def __init__(self, name: str, proc, pipe_w: int):
+        self.name, self.proc, self._w = name, proc, pipe_w
+
+    @classmethod
+    def start(cls, dag: Dag, name: str, verbose: bool, force: bool, lock_fds: tuple):
+        if os.environ.get("PIPELINE_AHEAD", "1") == "0":
+            return None
+        match = _MODULE_CMD.fullmatch(dag.stages[name].cmd.strip())
+        if match is None:
+            return None
+        env = _stage_env(verbose, force)
+        exe = shutil.which(dag.stages[name].cmd.split()[0], path=env["PATH"])
+        if exe is None:
+            return None
+        try:
+            r, w = os.pipe()
+        except OSError:
+            return None
+        try:
+            proc = subprocess.Popen([exe, "-m", "pipeline.launch", str(r), match.group(1)],
+                                    cwd=dag.root, env=env, preexec_fn=child_dies_with_us(signal.SIGTERM),
+                                    pass_fds=(r, *lock_fds))
+        except OSError:
+            os.close(w)
+            return None
+        finally:
+            os.close(r)
+        return cls(name, proc, w)
+
+    def go(self):
+        """The process, told to run its stage now; None if it is gone (run the cmd then)."""
+        try:
+            if self.proc.poll() is not None:
+                return None
+            os.write(self._w, b"go\n")
+            return self.proc
+        except OSError:  # it died between the poll and the write
+            self._end()
+            return None
+        finally:
+            self._close_pipe()
+
+    def close(self) -> None:
+        """End it unused.  It has only imported modules (nothing of the workspace is open),
+        so it is killed rather than left to finish a 3 s import of torch first."""
+        self._close_pipe()
+        self._end()
+
+    def _end(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait()
+
+    def _close_pipe(self) -> None:
+        if self._w >= 0:
+            os.close(self._w)
+            self._w = -1
 
 
 def _stop_stage(proc, sig: int, grace: float = 20.0) -> None:
@@ -249,6 +331,7 @@ class Runner:
         self.cache = Cache(self.root)
         self.cache.link_own_cache()  # after `dvc init`: what .pipeline/cache holds, into DVC's cache
         self.lock = read_lock(self.root)
+        self._ahead: Ahead | None = None  # the next stage's interpreter, while a stage runs
 
     def _base(self, name: str, entry: dict) -> str | None:
         """The run-cache's extra key part for a stage that reuses its previous version."""
@@ -334,51 +417,67 @@ class Runner:
             imported, skip, problems = self.imports(names, restore=not dry)
             if problems:
                 raise ArtifactError("; ".join(f"stage '{k}': {v}" for k, v in problems.items()))
-            for i, name in enumerate(names):
-                if name in skip:
-                    self.echo(f"Stage '{name}' skipped: not needed, an imported dataset downstream replaces its work")
-                    results.append(StageResult(name, "skipped", detail="superseded by import"))
-                    continue
-                if name in imported:
-                    self.echo(f"Stage '{name}' uses the imported {imported[name]['source']}")
-                    results.append(StageResult(name, "skipped", detail="imported"))
-                    continue
-                status = stage_status(self.dag, self.dag.stages[name], self.lock.get(name), self.hasher)
-                if not status.stale and not force:
-                    self.echo(f"Stage '{name}' is up to date, skipping")
-                    results.append(StageResult(name, "skipped"))
-                    continue
-                why = "; ".join(status.reasons[:3]) if status.stale else "forced"
-                if dry:
-                    self.echo(f"would run stage '{name}' ({why}): {self.dag.stages[name].cmd}")
-                    results.append(StageResult(name, "dry", detail=why))
-                    continue
-                if not force and self._try_restore(name):
-                    self.echo(f"Stage '{name}' restored from the run-cache ({why})")
-                    results.append(StageResult(name, "restored"))
-                    continue
-                self.echo(f"Running stage '{name}' ({why}): {self.dag.stages[name].cmd}")
-                # a forced run is fresh, and is cached as fresh; otherwise a reusing stage's
-                # result is keyed also by the version it derived from
-                base = None if force else self._base(name, current_entry(
-                    self.dag, self.dag.stages[name], self.hasher, with_outs=False))
-                try:
-                    secs = run_stage_cmd(self.dag, name, self.verbose,
-                                         tuple(f.fileno() for f in lock), force)
-                    self._record(name, base)
-                except (StageFailed, ArtifactError) as exc:
-                    results.append(StageResult(name, "failed", detail=str(exc)))
-                    for rest in names[i + 1:]:
-                        self.echo(f"Skipped stage '{rest}': an upstream stage failed")
-                        results.append(StageResult(rest, "blocked"))
-                    self.hasher.save()
-                    raise
-                self.echo(f"Stage '{name}' done in {secs:.1f} s")
-                results.append(StageResult(name, "ran", secs))
-            if not dry and any(r.status in ("ran", "restored") for r in results):
-                self._save_history()
+            try:
+                self._run_stages(names, results, force, dry, lock, imported, skip)
+            finally:
+                if self._ahead is not None:
+                    self._ahead.close()
+                    self._ahead = None
         self.hasher.save()
         return results
+
+    def _run_stages(self, names, results, force, dry, lock, imported, skip):
+        for i, name in enumerate(names):
+            if self._ahead is not None and self._ahead.name != name:
+                self._ahead.close()  # started for a stage that turned out not to run
+                self._ahead = None
+            if name in skip:
+                self.echo(f"Stage '{name}' skipped: not needed, an imported dataset downstream replaces its work")
+                results.append(StageResult(name, "skipped", detail="superseded by import"))
+                continue
+            if name in imported:
+                self.echo(f"Stage '{name}' uses the imported {imported[name]['source']}")
+                results.append(StageResult(name, "skipped", detail="imported"))
+                continue
+            status = stage_status(self.dag, self.dag.stages[name], self.lock.get(name), self.hasher)
+            if not status.stale and not force:
+                self.echo(f"Stage '{name}' is up to date, skipping")
+                results.append(StageResult(name, "skipped"))
+                continue
+            why = "; ".join(status.reasons[:3]) if status.stale else "forced"
+            if dry:
+                self.echo(f"would run stage '{name}' ({why}): {self.dag.stages[name].cmd}")
+                results.append(StageResult(name, "dry", detail=why))
+                continue
+            if not force and self._try_restore(name):
+                self.echo(f"Stage '{name}' restored from the run-cache ({why})")
+                results.append(StageResult(name, "restored"))
+                continue
+            self.echo(f"Running stage '{name}' ({why}): {self.dag.stages[name].cmd}")
+            # a forced run is fresh, and is cached as fresh; otherwise a reusing stage's
+            # result is keyed also by the version it derived from
+            base = None if force else self._base(name, current_entry(
+                self.dag, self.dag.stages[name], self.hasher, with_outs=False))
+            mine, self._ahead = self._ahead, None
+            following = names[i + 1] if i + 1 < len(names) else None
+            if following is not None and following not in skip and following not in imported:
+                self._ahead = Ahead.start(self.dag, following, self.verbose, force,
+                                          tuple(f.fileno() for f in lock))
+            try:
+                secs = run_stage_cmd(self.dag, name, self.verbose,
+                                     tuple(f.fileno() for f in lock), force, ahead=mine)
+                self._record(name, base)
+            except (StageFailed, ArtifactError) as exc:
+                results.append(StageResult(name, "failed", detail=str(exc)))
+                for rest in names[i + 1:]:
+                    self.echo(f"Skipped stage '{rest}': an upstream stage failed")
+                    results.append(StageResult(rest, "blocked"))
+                self.hasher.save()
+                raise
+            self.echo(f"Stage '{name}' done in {secs:.1f} s")
+            results.append(StageResult(name, "ran", secs))
+        if not dry and any(r.status in ("ran", "restored") for r in results):
+            self._save_history()
 
     def imports(self, names: list[str], restore: bool = False) -> tuple[dict, set, dict]:
         """Imports that stand, the stages of ``names`` they make unnecessary, and the

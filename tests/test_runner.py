@@ -268,3 +268,95 @@ def test_dag_command(ws2d):
     assert "evaluate  <- midpoints, train" in text
     mer = ws2d.cli("dag", "--mermaid", check=True).stdout
     assert mer.startswith("flowchart TD") and "    plan --> filter" in mer
+
+
+TOY_STAGE = '''
+import json, os, sys, time
+from toy_slow_{name} import IMPORTED_AT  # a slow import (torch, for the train stage)
+
+
+def main():
+    started = time.time()
+    if {fail}:
+        sys.exit(1)
+    time.sleep({work_s})
+    doc = {{"imported_at": IMPORTED_AT, "started_at": started, "finished_at": time.time(),
+           "launched": b"pipeline.launch" in open("/proc/self/cmdline", "rb").read(), "name": __name__, "argv0": sys.argv[0],
+           "pid": os.getpid()}}
+    with open("{out}", "w") as fh:
+        json.dump(doc, fh)
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except KeyboardInterrupt:  # as every stage does (pipeline.stage_main)
+        sys.exit(130)
+'''
+
+
+def _toy_dag(ws, fail_a=False):
+    """Three stages in a chain: toy_a (a quick import, 2 s of work), toy_b (importing a
+    module that takes 1.5 s, as the train stage's torch does), and toy_c, whose cmd is not a plain `python -m MODULE` (a comment follows it)."""
+    for name, import_s, work_s, fail in (("a", 0, 2.0, fail_a), ("b", 1.5, 0, False),
+                                         ("c", 0, 0, False)):
+        ws.file(f"toy_slow_{name}.py").write_text(
+            f"import time\nIMPORTED_AT = time.time()\ntime.sleep({import_s})\n")
+        ws.file(f"toy_{name}.py").write_text(TOY_STAGE.format(name=name, work_s=work_s,
+                                                               fail=fail, out=f"{name}.json"))
+    dvc = {"stages": {
+        "a": {"cmd": "python -m toy_a", "outs": ["a.json"]},
+        "b": {"cmd": "python -m toy_b", "deps": ["a.json"], "outs": ["b.json"]},
+        "c": {"cmd": "python -m toy_c  # run by the shell", "deps": ["b.json"], "outs": ["c.json"]}}}
+    ws.file("dvc.yaml").write_text(yaml.safe_dump(dvc, sort_keys=False))
+
+
+def _launchers_left(ws) -> list[str]:
+    out = subprocess.run(["pgrep", "-af", "pipeline.launch"], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if "toy_" in line and str(ws.path) not in line
+            and "pgrep" not in line]
+
+
+def test_the_next_stage_imports_while_the_stage_before_it_runs(ws2d):
+    _toy_dag(ws2d)
+    out = ws2d.cli("run", "all", check=True).stdout
+    a, b, c = (json.loads(ws2d.file(f"{n}.json").read_text()) for n in "abc")
+    # b's interpreter was started when a started, and had imported its module (1.5 s)
+    # before a finished its 2 s of work; it ran only after a finished, as __main__
+    assert b["launched"] and b["name"] == "__main__" and b["argv0"].endswith("toy_b.py")
+    assert b["imported_at"] < a["finished_at"] <= b["started_at"]
+    assert b["started_at"] - b["imported_at"] > 0.3  # it waited for its turn
+    assert not a["launched"] and a["name"] == "__main__"  # the first stage starts as always
+    assert not c["launched"] and c["argv0"].endswith("toy_c.py")  # not `python -m M`: a shell
+    assert c["started_at"] >= b["finished_at"]
+    assert "Stage 'b' done in" in out and not _launchers_left(ws2d)
+    # the same run without it: the same files, each stage started as its cmd says
+    for n in "abc":
+        ws2d.file(f"{n}.json").unlink()
+    ws2d.cli("run", "all", check=True, env={"PIPELINE_AHEAD": "0"})
+    assert not json.loads(ws2d.file("b.json").read_text())["launched"]
+
+
+def test_a_failed_stage_ends_the_next_stages_waiting_interpreter(ws2d):
+    _toy_dag(ws2d, fail_a=True)
+    out = ws2d.cli("run", "all")
+    assert out.returncode == 8 and "stage 'a' failed (exit code 1)" in out.stderr
+    assert "Skipped stage 'b': an upstream stage failed" in out.stdout
+    assert "Traceback" not in out.stderr
+    assert not ws2d.file("b.json").exists() and not _launchers_left(ws2d)
+
+
+def test_ctrl_c_while_the_next_stage_waits_gives_one_line_and_no_traceback(ws2d):
+    _toy_dag(ws2d)
+    proc = subprocess.Popen([*PIPELINE, "run", "all"], cwd=ws2d.path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # b's interpreter is waiting once its module is imported: a's 2 s of work leave time
+    assert wait_for(lambda: any("toy_b" in line for line in subprocess.run(
+        ["pgrep", "-af", "pipeline.launch"], capture_output=True, text=True).stdout.splitlines()),
+        timeout=30)
+    time.sleep(1.6)
+    os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, (out, err)
+    assert "Traceback" not in err and "interrupted" in err
+    assert not ws2d.file("b.json").exists() and not _launchers_left(ws2d)
