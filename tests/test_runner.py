@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 
 import yaml
@@ -360,3 +361,29 @@ def test_ctrl_c_while_the_next_stage_waits_gives_one_line_and_no_traceback(ws2d)
     assert proc.returncode == 130, (out, err)
     assert "Traceback" not in err and "interrupted" in err
     assert not ws2d.file("b.json").exists() and not _launchers_left(ws2d)
+
+
+def test_the_waiting_interpreter_loads_the_kernels_an_earlier_run_compiled(ws2d):
+    """pipeline.launch loads, while it waits, the numba kernels that the session's finished
+    run compiled (this workspace holds them, as a checkout does after its first run): from
+    the cache, for this CPU, with nothing compiled; and it stops as soon as told to."""
+    code = """
+import json
+import stages.midpoints  # noqa: F401  (imports pipeline.fastpath at module level)
+from numba.core.dispatcher import Dispatcher
+from pipeline import fastpath, launch
+told = launch.load_kernels(lambda: True)
+n = launch.load_kernels(lambda: False)
+again = launch.load_kernels(lambda: False)
+kernels = [d for d in vars(fastpath).values() if isinstance(d, Dispatcher)]
+print(json.dumps({"told": told, "n": n, "again": again,
+                  "overloads": sum(len(d.overloads) for d in kernels),
+                  "hits": sum(sum(d._cache_hits.values()) for d in kernels),
+                  "misses": sum(sum(d._cache_misses.values()) for d in kernels)}))
+"""
+    out = subprocess.run([sys.executable, "-c", code], cwd=ws2d.path, capture_output=True,
+                         text=True, check=True, timeout=300)
+    doc = json.loads(out.stdout.splitlines()[-1])
+    assert doc["told"] == 0 and doc["again"] == 0  # stopped at once; nothing loaded twice
+    assert doc["n"] > 0 and doc["overloads"] == doc["n"] == doc["hits"]
+    assert doc["misses"] == 0  # every one from the cache: nothing compiled while waiting
