@@ -13,6 +13,7 @@ after it succeeds, so a killed or failed stage stays stale and reruns next time.
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import fcntl
 import json
@@ -195,6 +196,40 @@ def run_stage_cmd(dag: Dag, name: str, verbose: bool = False, lock_fds: tuple = 
 _MODULE_CMD = re.compile(r"python3? -m ([A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*)")
 
 
+def importable_early(root: Path, module: str) -> bool:
+    """Whether importing ``module`` (a file of the project) before its turn runs nothing
+    but definitions: its top level holds only a docstring, imports, function and class
+    definitions, assignments without calls, and ``if __name__ == "__main__":`` blocks, as
+    every shipped stage's does.  A script whose work is at its top level would do that
+    work on import, before the stage before it has finished: it runs as its cmd says,
+    when its turn comes.  (What the module imports is imported early too: a stage
+    module that reads inputs when imported would have to say so at its top level.)"""
+    path = root.joinpath(*module.split(".")).with_suffix(".py")
+    try:
+        tree = ast.parse(path.read_bytes())
+    except (OSError, SyntaxError, ValueError):
+        return False
+    for node in tree.body:
+        if isinstance(node, (ast.Import, ast.ImportFrom, ast.FunctionDef, ast.AsyncFunctionDef,
+                             ast.ClassDef)):
+            continue
+        if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant):
+            continue  # a docstring
+        if isinstance(node, (ast.Assign, ast.AnnAssign)):
+            if node.value is None or not any(isinstance(n, (ast.Call, ast.Await, ast.Yield))
+                                             for n in ast.walk(node.value)):
+                continue
+            return False
+        if (isinstance(node, ast.If) and isinstance(node.test, ast.Compare)
+                and isinstance(node.test.left, ast.Name) and node.test.left.id == "__name__"
+                and len(node.test.ops) == 1 and isinstance(node.test.ops[0], ast.Eq)
+                and isinstance(node.test.comparators[0], ast.Constant)
+                and node.test.comparators[0].value == "__main__"):
+            continue
+        return False
+    return True
+
+
 class Ahead:
     """The next stage's interpreter, started when a stage starts: ``python -m
     pipeline.launch`` imports the stage's module (numpy, pyarrow, numba, OMPL, torch:
@@ -214,7 +249,7 @@ class Ahead:
         if os.environ.get("PIPELINE_AHEAD", "1") == "0":
             return None
         match = _MODULE_CMD.fullmatch(dag.stages[name].cmd.strip())
-        if match is None:
+        if match is None or not importable_early(Path(dag.root), match.group(1)):
             return None
         env = _stage_env(verbose, force)
         exe = shutil.which(dag.stages[name].cmd.split()[0], path=env["PATH"])

@@ -297,18 +297,30 @@ if __name__ == "__main__":
 
 
 def _toy_dag(ws, fail_a=False):
-    """Three stages in a chain: toy_a (a quick import, 2 s of work), toy_b (importing a
-    module that takes 1.5 s, as the train stage's torch does), and toy_c, whose cmd is not a plain `python -m MODULE` (a comment follows it)."""
+    """Four stages in a chain: toy_a (a quick import, 2 s of work), toy_b (importing a
+    module that takes 1.5 s, as the train stage's torch does), toy_c, whose cmd is not a
+    plain `python -m MODULE` (a comment follows it), and toy_d, a script with its work at
+    its top level."""
     for name, import_s, work_s, fail in (("a", 0, 2.0, fail_a), ("b", 1.5, 0, False),
                                          ("c", 0, 0, False)):
         ws.file(f"toy_slow_{name}.py").write_text(
             f"import time\nIMPORTED_AT = time.time()\ntime.sleep({import_s})\n")
         ws.file(f"toy_{name}.py").write_text(TOY_STAGE.format(name=name, work_s=work_s,
                                                                fail=fail, out=f"{name}.json"))
+    # toy_d does its work at its top level, as many scripts do: importing it early would
+    # run it before c has finished
+    ws.file("toy_d.py").write_text(
+        "import json, sys, time\n"
+        "started = time.time()\n"
+        "c = json.load(open('c.json'))\n"
+        "json.dump({'started_at': started, 'saw_c_finished_at': c['finished_at'],\n"
+        "           'launched': b'pipeline.launch' in open('/proc/self/cmdline', 'rb').read()},\n"
+        "          open('d.json', 'w'))\n")
     dvc = {"stages": {
         "a": {"cmd": "python -m toy_a", "outs": ["a.json"]},
         "b": {"cmd": "python -m toy_b", "deps": ["a.json"], "outs": ["b.json"]},
-        "c": {"cmd": "python -m toy_c  # run by the shell", "deps": ["b.json"], "outs": ["c.json"]}}}
+        "c": {"cmd": "python -m toy_c  # run by the shell", "deps": ["b.json"], "outs": ["c.json"]},
+        "d": {"cmd": "python -m toy_d", "deps": ["c.json"], "outs": ["d.json"]}}}
     ws.file("dvc.yaml").write_text(yaml.safe_dump(dvc, sort_keys=False))
 
 
@@ -330,9 +342,11 @@ def test_the_next_stage_imports_while_the_stage_before_it_runs(ws2d):
     assert not a["launched"] and a["name"] == "__main__"  # the first stage starts as always
     assert not c["launched"] and c["argv0"].endswith("toy_c.py")  # not `python -m M`: a shell
     assert c["started_at"] >= b["finished_at"]
+    d = json.loads(ws2d.file("d.json").read_text())
+    assert not d["launched"] and d["started_at"] >= c["finished_at"]  # a script: as written
     assert "Stage 'b' done in" in out and not _launchers_left(ws2d)
     # the same run without it: the same files, each stage started as its cmd says
-    for n in "abc":
+    for n in "abcd":
         ws2d.file(f"{n}.json").unlink()
     ws2d.cli("run", "all", check=True, env={"PIPELINE_AHEAD": "0"})
     assert not json.loads(ws2d.file("b.json").read_text())["launched"]
@@ -387,3 +401,28 @@ print(json.dumps({"told": told, "n": n, "again": again,
     assert doc["told"] == 0 and doc["again"] == 0  # stopped at once; nothing loaded twice
     assert doc["n"] > 0 and doc["overloads"] == doc["n"] == doc["hits"]
     assert doc["misses"] == 0  # every one from the cache: nothing compiled while waiting
+
+
+def test_only_a_module_whose_import_runs_definitions_is_started_early(tmp_path):
+    from conftest import ROOT
+    from pipeline.runner import importable_early
+
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    for name, body in dvc["stages"].items():  # every shipped stage qualifies
+        assert importable_early(ROOT, body["cmd"].split()[-1]), name
+    cases = {
+        '"""doc"""\nimport os\nfrom x import y\nN = 8\nT: int = 2 * N\n'
+        'def f():\n    os.remove("a")\nclass C:\n    pass\n'
+        'if __name__ == "__main__":\n    f()\n': True,
+        'import os\nos.remove("a")\n': False,  # work at the top level
+        'DATA = open("a").read()\n': False,  # an assignment that calls
+        'for i in range(3):\n    pass\n': False,
+        'if True:\n    main()\n': False,
+        'if __name__ != "__main__":\n    main()\n': False,
+        'with open("a") as fh:\n    pass\n': False,
+        'def broken(:\n': False,  # a syntax error: run as written, which reports it
+    }
+    for i, (src, early) in enumerate(cases.items()):
+        (tmp_path / f"m{i}.py").write_text(src)
+        assert importable_early(tmp_path, f"m{i}") is early, src
+    assert not importable_early(tmp_path, "nosuch")
