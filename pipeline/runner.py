@@ -220,7 +220,7 @@ def importable_early(root: Path, module: str) -> bool:
                                              for n in ast.walk(node.value)):
                 continue
             return False
-        if (isinstance(node, ast.If) and isinstance(node.test, ast.Compare)
+        if (isinstance(node, ast.If) and not node.orelse and isinstance(node.test, ast.Compare)
                 and isinstance(node.test.left, ast.Name) and node.test.left.id == "__name__"
                 and len(node.test.ops) == 1 and isinstance(node.test.ops[0], ast.Eq)
                 and isinstance(node.test.comparators[0], ast.Constant)
@@ -263,7 +263,7 @@ class Ahead:
             proc = subprocess.Popen([exe, "-m", "pipeline.launch", str(r), match.group(1)],
                                     cwd=dag.root, env=env, preexec_fn=child_dies_with_us(signal.SIGTERM),
                                     pass_fds=(r, *lock_fds))
-        except OSError:
+        except (OSError, subprocess.SubprocessError):
             os.close(w)
             return None
         finally:
@@ -496,8 +496,13 @@ class Runner:
             mine, self._ahead = self._ahead, None
             following = names[i + 1] if i + 1 < len(names) else None
             if following is not None and following not in skip and following not in imported:
-                self._ahead = Ahead.start(self.dag, following, self.verbose, force,
-                                          tuple(f.fileno() for f in lock))
+                try:
+                    self._ahead = Ahead.start(self.dag, following, self.verbose, force,
+                                              tuple(f.fileno() for f in lock))
+                except BaseException:  # an interrupt while it forks: end this stage's too
+                    if mine is not None:
+                        mine.close()
+                    raise
             try:
                 secs = run_stage_cmd(self.dag, name, self.verbose,
                                      tuple(f.fileno() for f in lock), force, ahead=mine)

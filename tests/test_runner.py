@@ -420,9 +420,28 @@ def test_only_a_module_whose_import_runs_definitions_is_started_early(tmp_path):
         'if True:\n    main()\n': False,
         'if __name__ != "__main__":\n    main()\n': False,
         'with open("a") as fh:\n    pass\n': False,
+        'if __name__ == "__main__":\n    main()\nelse:\n    work()\n': False,  # runs on import
         'def broken(:\n': False,  # a syntax error: run as written, which reports it
     }
     for i, (src, early) in enumerate(cases.items()):
         (tmp_path / f"m{i}.py").write_text(src)
         assert importable_early(tmp_path, f"m{i}") is early, src
     assert not importable_early(tmp_path, "nosuch")
+
+
+def test_a_run_started_with_ctrl_c_ignored_keeps_ignoring_it_in_every_stage(ws2d):
+    """`pipeline run all &` from a script ignores SIGINT: so does every stage, as the shell
+    that runs a cmd leaves it ignored, the interpreters started ahead included."""
+    _toy_dag(ws2d)
+    proc = subprocess.Popen([*PIPELINE, "run", "all"], cwd=ws2d.path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    assert wait_for(lambda: any("toy_b" in line for line in subprocess.run(
+        ["pgrep", "-af", "pipeline.launch"], capture_output=True, text=True).stdout.splitlines()),
+        timeout=30)
+    time.sleep(1.6)
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, (out, err)
+    assert json.loads(ws2d.file("b.json").read_text())["launched"]
+    assert ws2d.file("d.json").exists() and not _launchers_left(ws2d)
