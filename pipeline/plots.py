@@ -8,25 +8,24 @@ import io
 import itertools
 from pathlib import Path
 
+import matplotlib
 import numpy as np
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Rectangle
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # also gives figures the "3d" projection
 
 from . import artifacts as art
 from .geometry import Box, Sphere
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _png(fig) -> bytes:
+def _png(fig: Figure) -> bytes:
+    """The figure as PNG bytes.  The figures are matplotlib's object API (``Figure``, drawn by
+    Agg when saved), never pyplot: no global backend is chosen, so importing this module
+    leaves a notebook's alone, and there is no figure registry to close them in."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight", metadata={"Software": None})
-    _plt().close(fig)
     return buf.getvalue()
 
 
@@ -41,8 +40,8 @@ def learning_curves(target: Path, curves: dict, k: int) -> None:
 def learning_curves_png(curves: dict, k: int) -> bytes:
     """The learning curves (``curves``: epoch, train, val lists as the train stage keeps
     them) of ``k`` networks as PNG bytes."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig = Figure(figsize=(7, 4.2))
+    ax = fig.subplots()
     epochs = np.asarray(curves["epoch"])
     train = np.asarray(curves["train"])
     val = np.asarray(curves["val"]) if curves["val"] else None
@@ -55,7 +54,7 @@ def learning_curves_png(curves: dict, k: int) -> bytes:
             ax.fill_between(epochs, data.min(axis=1), data.max(axis=1), color="tab:blue",
                             alpha=0.12 if ls == "-" else 0.06)
         k = 0
-    colors = plt.cm.viridis(np.linspace(0, 0.9, max(k, 1)))
+    colors = matplotlib.colormaps["viridis"](np.linspace(0, 0.9, max(k, 1)))
     for net in range(k):
         ax.plot(epochs, train[:, net], color=colors[net], lw=1.2, label=f"N{net + 1} train")
         if val is not None:
@@ -73,9 +72,7 @@ def learning_curves_png(curves: dict, k: int) -> bytes:
 # environment drawing
 
 
-def _draw_env_2d(ax, env, plt):
-    from matplotlib.patches import Circle, Rectangle
-
+def _draw_env_2d(ax, env):
     lo, hi = env.bounds.low, env.bounds.high
     for reg, color, label in ((env.start_region, "tab:green", "start region"),
                               (env.goal_region, "tab:red", "goal region")):
@@ -103,8 +100,6 @@ def _box_faces(lo, hi):
 
 
 def _draw_env_3d(ax, env):
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-
     for o in env.obstacles:
         if isinstance(o, Box):
             ax.add_collection3d(Poly3DCollection(_box_faces(o.low, o.high), facecolor="0.55",
@@ -129,17 +124,17 @@ def _draw_env_3d(ax, env):
 def paths_plot(target: Path, env, recalled: np.ndarray, rrt: list, collided: np.ndarray,
                title: str) -> None:
     """Recalled paths (blue, red where they collide) beside smoothed RRT paths (orange)."""
-    plt = _plt()
     if env.dimension == 2:
-        fig, ax = plt.subplots(figsize=(6.4, 6.4))
-        _draw_env_2d(ax, env, plt)
+        fig = Figure(figsize=(6.4, 6.4))
+        ax = fig.subplots()
+        _draw_env_2d(ax, env)
         for path in rrt:
             ax.plot(path[:, 0], path[:, 1], color="tab:orange", lw=1.0, alpha=0.8)
         for path, bad in zip(recalled, collided):
             ax.plot(path[:, 0], path[:, 1], "-o", color="tab:red" if bad else "tab:blue", lw=1.2,
                     ms=2.5, alpha=0.9)
     else:
-        fig = plt.figure(figsize=(7.5, 7))
+        fig = Figure(figsize=(7.5, 7))
         ax = fig.add_subplot(projection="3d")
         _draw_env_3d(ax, env)
         for path in rrt:
@@ -148,8 +143,6 @@ def paths_plot(target: Path, env, recalled: np.ndarray, rrt: list, collided: np.
             ax.plot(path[:, 0], path[:, 1], path[:, 2], "-o", color="tab:red" if bad else "tab:blue",
                     lw=1.2, ms=2.0)
         ax.view_init(elev=22, azim=-60)
-    from matplotlib.lines import Line2D
-
     handles = [Line2D([], [], color="tab:blue", marker="o", ms=3, label="recalled (L-MLN)"),
                Line2D([], [], color="tab:orange", label="RRT + smoothing"),
                Line2D([], [], color="tab:red", marker="o", ms=3, label="recalled, colliding")]
@@ -164,21 +157,23 @@ def midpoints_plot(target: Path, env, true_pts: np.ndarray, recalled_pts: np.nda
     ``true_pts`` and ``recalled_pts`` have shape (K, n, dim); 3D shows x-y.  Only the first
     three levels (N1..N7) get a panel: deeper ones are too many to read.
     """
-    plt = _plt()
     k = min(len(true_pts), 7)
     cols = min(k, 4)
     rows = int(np.ceil(k / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 3.4 * rows), squeeze=False)
+    fig = Figure(figsize=(3.4 * cols, 3.4 * rows))
+    axes = fig.subplots(rows, cols, squeeze=False)
     for net in range(k):
         ax = axes[net // cols][net % cols]
         if env.dimension == 2:
-            _draw_env_2d(ax, env, plt)
+            _draw_env_2d(ax, env)
         else:
             ax.set_xlim(env.bounds.low[0], env.bounds.high[0])
             ax.set_ylim(env.bounds.low[1], env.bounds.high[1])
             ax.set_aspect("equal")
         t, r = true_pts[net], recalled_pts[net]
-        ax.plot(np.stack([t[:, 0], r[:, 0]]), np.stack([t[:, 1], r[:, 1]]), color="0.6", lw=0.5)
+        # one collection of segments, true to recalled: a Line2D each (7 x 100) drew 0.3 s slower
+        ax.add_collection(LineCollection(np.stack([t[:, :2], r[:, :2]], axis=1), colors="0.6",
+                                         lw=0.5))
         ax.scatter(t[:, 0], t[:, 1], s=6, color="black", label="true")
         ax.scatter(r[:, 0], r[:, 1], s=6, color="tab:blue", label="recalled")
         err = np.median(np.linalg.norm(t - r, axis=1))
