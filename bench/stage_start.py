@@ -17,13 +17,14 @@ import argparse
 import hashlib
 import os
 import re
-import shutil
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from benchlib import copy_run
 
 ROOT = Path(__file__).resolve().parent.parent
 COPY = ["pipeline", "stages", "data", "models", "reports", "metrics", "plots", ".pipeline",
@@ -62,12 +63,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         ws = Path(tmp) / "ws"
         ws.mkdir()
-        for name in COPY:
-            src = ROOT / name
-            if src.is_dir():
-                shutil.copytree(src, ws / name, symlinks=True)
-            elif src.exists():
-                shutil.copy2(src, ws / name)
+        copy_run(ROOT, ws, COPY)
         rows = {False: [], True: []}
         digests = {False: set(), True: set()}
         for r in range(args.repeats):

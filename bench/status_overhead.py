@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from benchlib import copy_run
 
 ROOT = Path(__file__).resolve().parent.parent
 COPY = ["pipeline", "stages", "data", "models", "reports", "metrics", "plots", ".pipeline", ".dvc",
@@ -43,12 +44,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         ws = Path(tmp) / "ws"
         ws.mkdir()
-        for name in COPY:
-            src = ROOT / name
-            if src.is_dir():
-                shutil.copytree(src, ws / name, symlinks=True)
-            elif src.exists():
-                shutil.copy2(src, ws / name)
+        copy_run(ROOT, ws, COPY)
         if not (ws / ".dvc").is_dir():
             subprocess.run([str(bindir / "dvc"), "init", "--no-scm", "-q"], cwd=ws, env=env, check=True)
         _, o = timed(ours_cmd, ws, env)  # new inodes: the first status rehashes, links the cache

@@ -95,12 +95,55 @@ def code_closure(root: Path, start: str | Path) -> list[str]:
     return sorted(f.relative_to(root).as_posix() for f in seen)
 
 
+def _python_m(cmd: str) -> list[str] | None:
+    """The words of a command ``python... -m MODULE [ARGS]`` (MODULE a dotted name), else None."""
+    words = cmd.split()
+    if (len(words) >= 3 and words[0].startswith("python") and words[1] == "-m"
+            and all(part.isidentifier() for part in words[2].split("."))):
+        return words
+    return None
+
+
 def stage_module(cmd: str) -> str | None:
     """``stages/NAME.py`` for a command ``python -m stages.NAME``, else None."""
-    words = cmd.split()
-    if len(words) >= 3 and words[0].startswith("python") and words[1] == "-m":
-        return words[2].replace(".", "/") + ".py"
-    return None
+    words = _python_m(cmd)
+    return words[2].replace(".", "/") + ".py" if words else None
+
+
+def module_only(cmd: str) -> str | None:
+    """MODULE for a command that is exactly ``python -m MODULE`` (no arguments), else None."""
+    words = _python_m(cmd)
+    return words[2] if words and len(words) == 3 else None
+
+
+def defines_only(file: Path) -> bool:
+    """Whether importing ``file`` runs nothing but definitions: its top level holds only a
+    docstring, imports, function and class definitions, assignments without calls, and
+    ``if __name__ == "__main__":`` blocks (without ``else``), as every shipped stage's
+    does.  False for a file that cannot be read or parsed."""
+    try:
+        tree = ast.parse(Path(file).read_bytes())
+    except (OSError, SyntaxError, ValueError):
+        return False
+    for node in tree.body:
+        if isinstance(node, (ast.Import, ast.ImportFrom, ast.FunctionDef, ast.AsyncFunctionDef,
+                             ast.ClassDef)):
+            continue
+        if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant):
+            continue  # a docstring
+        if isinstance(node, (ast.Assign, ast.AnnAssign)):
+            if node.value is None or not any(isinstance(n, (ast.Call, ast.Await, ast.Yield))
+                                             for n in ast.walk(node.value)):
+                continue
+            return False
+        if (isinstance(node, ast.If) and not node.orelse and isinstance(node.test, ast.Compare)
+                and isinstance(node.test.left, ast.Name) and node.test.left.id == "__name__"
+                and len(node.test.ops) == 1 and isinstance(node.test.ops[0], ast.Eq)
+                and isinstance(node.test.comparators[0], ast.Constant)
+                and node.test.comparators[0].value == "__main__"):
+            continue
+        return False
+    return True
 
 
 def main(argv: list[str]) -> int:

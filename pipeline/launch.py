@@ -5,9 +5,10 @@ which imports numpy, pyarrow, numba, OMPL or torch: 0.3 to 3 s of a stage's star
 then waits for one line on the pipe FD, meanwhile loading the numba kernels that
 those modules compiled in an earlier run (:func:`load_kernels`).  ``go`` runs MODULE
 as ``python -m MODULE`` would (:func:`runpy.run_module` as ``__main__``,
-``sys.argv`` and all, with the imports now cached); anything else, or the pipe closing, ends the process at once
-and quietly.  :func:`pipeline.runner.run_stage_cmd` starts one for the next stage of a
-run when a stage starts (:class:`pipeline.runner.Ahead`), so the next stage's imports
+``sys.argv`` and all, with the imports now cached); anything else, or the pipe
+closing, ends the process at once and quietly.  :func:`pipeline.runner.run_stage_cmd`
+starts one for the next stage of a run when a stage starts
+(:class:`pipeline.runner.Ahead`), so the next stage's imports
 overlap this stage's work; the stage itself, its inputs and its outputs are exactly
 those of its ``cmd`` (nothing of the workspace is read before ``go``).
 """

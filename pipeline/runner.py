@@ -13,12 +13,10 @@ after it succeeds, so a killed or failed stage stays stale and reruns next time.
 
 from __future__ import annotations
 
-import ast
 import contextlib
 import fcntl
 import json
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -27,6 +25,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from . import codedeps
 from .cache import Cache, CorruptObject
 from .dag import Dag, plan_order, topo_order
 from .errors import ArtifactError, Interrupted, RunLocked, StageFailed, describe_exit
@@ -193,43 +192,6 @@ def run_stage_cmd(dag: Dag, name: str, verbose: bool = False, lock_fds: tuple = 
     return time.monotonic() - t0
 
 
-_MODULE_CMD = re.compile(r"python3? -m ([A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*)")
-
-
-def importable_early(root: Path, module: str) -> bool:
-    """Whether importing ``module`` (a file of the project) before its turn runs nothing
-    but definitions: its top level holds only a docstring, imports, function and class
-    definitions, assignments without calls, and ``if __name__ == "__main__":`` blocks, as
-    every shipped stage's does.  A script whose work is at its top level would do that
-    work on import, before the stage before it has finished: it runs as its cmd says,
-    when its turn comes.  (What the module imports is imported early too: a stage
-    module that reads inputs when imported would have to say so at its top level.)"""
-    path = root.joinpath(*module.split(".")).with_suffix(".py")
-    try:
-        tree = ast.parse(path.read_bytes())
-    except (OSError, SyntaxError, ValueError):
-        return False
-    for node in tree.body:
-        if isinstance(node, (ast.Import, ast.ImportFrom, ast.FunctionDef, ast.AsyncFunctionDef,
-                             ast.ClassDef)):
-            continue
-        if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant):
-            continue  # a docstring
-        if isinstance(node, (ast.Assign, ast.AnnAssign)):
-            if node.value is None or not any(isinstance(n, (ast.Call, ast.Await, ast.Yield))
-                                             for n in ast.walk(node.value)):
-                continue
-            return False
-        if (isinstance(node, ast.If) and not node.orelse and isinstance(node.test, ast.Compare)
-                and isinstance(node.test.left, ast.Name) and node.test.left.id == "__name__"
-                and len(node.test.ops) == 1 and isinstance(node.test.ops[0], ast.Eq)
-                and isinstance(node.test.comparators[0], ast.Constant)
-                and node.test.comparators[0].value == "__main__"):
-            continue
-        return False
-    return True
-
-
 class Ahead:
     """The next stage's interpreter, started when a stage starts: ``python -m
     pipeline.launch`` imports the stage's module (numpy, pyarrow, numba, OMPL, torch:
@@ -237,8 +199,13 @@ class Ahead:
     it runs, and waits; :meth:`go` lets it run the module as ``python -m MODULE``,
     :meth:`close` ends it unused (the stage turned out up to date, restored, or a
     stage before it failed).  Only for a ``cmd`` that is exactly ``python -m MODULE``
-    (every shipped stage); any other command runs as written, in a shell, when its
-    turn comes.  ``PIPELINE_AHEAD=0`` turns it off (bench/stage_start.py compares).
+    where importing MODULE runs nothing but definitions (:func:`codedeps.defines_only`:
+    every shipped stage): a script whose work is at its top level would do that work on
+    import, before the stage before it has finished, on stale inputs.  Any other command
+    runs as written, in a shell, when its turn comes.  (What the module imports is
+    imported early too: a stage module that reads inputs when imported would have to say
+    so at its top level.)  ``PIPELINE_AHEAD=0`` turns it off (bench/stage_start.py
+    compares).
     """
 
     def __init__(self, name: str, proc, pipe_w: int):
@@ -248,8 +215,9 @@ class Ahead:
     def start(cls, dag: Dag, name: str, verbose: bool, force: bool, lock_fds: tuple):
         if os.environ.get("PIPELINE_AHEAD", "1") == "0":
             return None
-        match = _MODULE_CMD.fullmatch(dag.stages[name].cmd.strip())
-        if match is None or not importable_early(Path(dag.root), match.group(1)):
+        module = codedeps.module_only(dag.stages[name].cmd)
+        if module is None or not codedeps.defines_only(
+                Path(dag.root).joinpath(*module.split(".")).with_suffix(".py")):
             return None
         env = _stage_env(verbose, force)
         exe = shutil.which(dag.stages[name].cmd.split()[0], path=env["PATH"])
@@ -260,7 +228,7 @@ class Ahead:
         except OSError:
             return None
         try:
-            proc = subprocess.Popen([exe, "-m", "pipeline.launch", str(r), match.group(1)],
+            proc = subprocess.Popen([exe, "-m", "pipeline.launch", str(r), module],
                                     cwd=dag.root, env=env, preexec_fn=child_dies_with_us(signal.SIGTERM),
                                     pass_fds=(r, *lock_fds))
         except (OSError, subprocess.SubprocessError):
@@ -495,17 +463,16 @@ class Runner:
                 self.dag, self.dag.stages[name], self.hasher, with_outs=False))
             mine, self._ahead = self._ahead, None
             following = names[i + 1] if i + 1 < len(names) else None
+            lock_fds = tuple(f.fileno() for f in lock)
             if following is not None and following not in skip and following not in imported:
                 try:
-                    self._ahead = Ahead.start(self.dag, following, self.verbose, force,
-                                              tuple(f.fileno() for f in lock))
+                    self._ahead = Ahead.start(self.dag, following, self.verbose, force, lock_fds)
                 except BaseException:  # an interrupt while it forks: end this stage's too
                     if mine is not None:
                         mine.close()
                     raise
             try:
-                secs = run_stage_cmd(self.dag, name, self.verbose,
-                                     tuple(f.fileno() for f in lock), force, ahead=mine)
+                secs = run_stage_cmd(self.dag, name, self.verbose, lock_fds, force, ahead=mine)
                 self._record(name, base)
             except (StageFailed, ArtifactError) as exc:
                 results.append(StageResult(name, "failed", detail=str(exc)))

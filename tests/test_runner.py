@@ -405,11 +405,17 @@ print(json.dumps({"told": told, "n": n, "again": again,
 
 def test_only_a_module_whose_import_runs_definitions_is_started_early(tmp_path):
     from conftest import ROOT
-    from pipeline.runner import importable_early
+    from pipeline.codedeps import defines_only, module_only
 
     dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
     for name, body in dvc["stages"].items():  # every shipped stage qualifies
-        assert importable_early(ROOT, body["cmd"].split()[-1]), name
+        module = module_only(body["cmd"])
+        assert module is not None, name
+        assert defines_only(ROOT.joinpath(*module.split(".")).with_suffix(".py")), name
+    assert module_only("python -m stages.plan") == "stages.plan"
+    for cmd in ("python -m stages.plan --fast", "python stages/plan.py", "python -m ../x",
+                "python -m", "bash -m stages.plan"):  # run as written
+        assert module_only(cmd) is None, cmd
     cases = {
         '"""doc"""\nimport os\nfrom x import y\nN = 8\nT: int = 2 * N\n'
         'def f():\n    os.remove("a")\nclass C:\n    pass\n'
@@ -425,8 +431,8 @@ def test_only_a_module_whose_import_runs_definitions_is_started_early(tmp_path):
     }
     for i, (src, early) in enumerate(cases.items()):
         (tmp_path / f"m{i}.py").write_text(src)
-        assert importable_early(tmp_path, f"m{i}") is early, src
-    assert not importable_early(tmp_path, "nosuch")
+        assert defines_only(tmp_path / f"m{i}.py") is early, src
+    assert not defines_only(tmp_path / "nosuch.py")
 
 
 def test_a_run_started_with_ctrl_c_ignored_keeps_ignoring_it_in_every_stage(ws2d):
