@@ -144,10 +144,13 @@ def status(ctx, as_json, quiet):
     from .params import load_params
 
     d = dagmod.load_dag(Path("."))
-    # a value `pipeline run` would refuse (exit 4) is no "up to date": say so first, as for
-    # a params.yaml that is missing or not YAML (also in sections no stage lists, e.g. run:)
+    # what `pipeline run` would refuse is no "up to date": say so first, with run's exit
+    # code: a params.yaml value (4; also in sections no stage lists, e.g. run:) or a file
+    # that is missing or not YAML, an environment file that does not load (3)
     load_params(d.root / dagmod.PARAMS_FILE)
     stale = [s for s in runner.status(d) if s.stale]
+    if stale:  # up to date, the environment's bytes and code are those of a run that loaded
+        runner.preflight(d.root)  # them; loading it (numpy: 0.1 s) is left to stale ones
     if as_json:
         _dump({"up_to_date": not stale, "stale": {s.name: s.reasons for s in stale}})
     elif quiet or ctx.obj["quiet"]:

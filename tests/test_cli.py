@@ -77,3 +77,34 @@ def test_status_refuses_a_value_that_run_would_refuse(ws2d):
     ws2d.file("params.yaml").write_text(good)
     st = ws2d.cli("status")  # valid again: only what is stale (sample ran, plan never did)
     assert st.returncode == 1 and st.stdout.startswith("plan:"), st
+
+
+def test_status_refuses_an_environment_that_run_would_refuse(ws2d):
+    """An environment file that does not load (malformed YAML, a box without its high
+    corner: exit 3) or is missing (dvc.yaml's dependency: exit 5) makes `pipeline status`
+    exit as `pipeline run` does, with its message, before any list of stale stages, in every
+    output mode."""
+    ws2d.cli("run", "sample", check=True)
+    env = ws2d.file(yaml.safe_load(ws2d.file("params.yaml").read_text())["env"])
+    good = env.read_text()
+    doc = yaml.safe_load(good)
+    kind, shape = next(iter(doc["obstacles"][0].items()))
+    no_size = {kind: dict(list(shape.items())[:1])}  # e.g. a box with its low corner only
+    for bad, code, says in ((good + "obstacles: [[[\n", 3, "malformed YAML"),
+                            (yaml.safe_dump({**doc, "obstacles": [no_size] + doc["obstacles"][1:]}),
+                             3, env.name),
+                            (None, 5, "does not exist")):
+        if bad is None:
+            env.unlink()
+        else:
+            env.write_text(bad)
+        ran = ws2d.cli("run", "plan")
+        assert ran.returncode == code and says in ran.stderr, ran
+        for args in (("status",), ("status", "--json"), ("status", "-q")):
+            st = ws2d.cli(*args)
+            assert st.returncode == code, (args, st)
+            assert st.stderr == ran.stderr and "Traceback" not in st.stderr, (st.stderr, ran.stderr)
+            assert st.stdout == "", st.stdout
+        env.write_text(good)
+    st = ws2d.cli("status")
+    assert st.returncode == 1 and st.stdout.startswith("plan:"), st
