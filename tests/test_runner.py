@@ -451,3 +451,60 @@ def test_a_run_started_with_ctrl_c_ignored_keeps_ignoring_it_in_every_stage(ws2d
     assert proc.returncode == 0, (out, err)
     assert json.loads(ws2d.file("b.json").read_text())["launched"]
     assert ws2d.file("d.json").exists() and not _launchers_left(ws2d)
+
+
+def test_a_stage_that_succeeded_ends_as_a_normal_exit_would_less_the_teardown(tmp_path):
+    """pipeline.stage_main.finish: the threads that are not daemons finish (a thread pool
+    left without shutdown is shut down by threading's own exit hook, not waited on for
+    ever), the atexit handlers run after them, tempfile's clean-up and the fork server's
+    (multiprocessing's folder for it) too, output not yet flushed comes out, and the exit
+    code is the one given."""
+    from conftest import ROOT
+
+    marks, tmp = tmp_path / "marks", tmp_path / "tmp"
+    script = f'''
+import atexit, multiprocessing, sys, tempfile, threading, time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+sys.path.insert(0, {str(ROOT)!r})
+from pipeline.stage_main import finish
+marks = Path({str(marks)!r})
+
+def late():
+    time.sleep(0.5)
+    with open(marks, "a") as fh:
+        fh.write("thread\\n")
+
+def handler():
+    with open(marks, "a") as fh:
+        fh.write("atexit\\n")
+
+def child():
+    pass
+
+if __name__ == "__main__":
+    ctx = multiprocessing.get_context("forkserver")
+    proc = ctx.Process(target=child)
+    proc.start()
+    proc.join()
+    threading.Thread(target=late).start()
+    pool = ThreadPoolExecutor(2)
+    pool.submit(lambda: None).result()  # its idle threads wait on their queue
+    atexit.register(handler)
+    kept = tempfile.TemporaryDirectory()
+    assert list(Path(tempfile.gettempdir()).iterdir())  # the server's folder, and kept
+    sys.stdout.write("no newline yet")
+    finish(int(sys.argv[1]))
+    print("never")
+'''
+    (tmp_path / "s.py").write_text(script)
+    tmp.mkdir()
+    for code in (0, 3):
+        marks.unlink(missing_ok=True)
+        out = subprocess.run([sys.executable, str(tmp_path / "s.py"), str(code)],
+                             capture_output=True, text=True, timeout=60,
+                             env=dict(os.environ, TMPDIR=str(tmp)))
+        assert out.returncode == code, out
+        assert out.stdout == "no newline yet", out.stdout
+        assert marks.read_text() == "thread\natexit\n"  # threads joined first, then atexit
+        assert list(tmp.iterdir()) == []  # tempfile's and the fork server's folders removed
