@@ -16,6 +16,7 @@ from pathlib import Path
 import click
 
 from .errors import InputError, PipelineError, interrupt_exit_code
+from .procs import flush_std_streams
 
 
 def _exit(code: int) -> None:
@@ -27,11 +28,7 @@ def _exit(code: int) -> None:
     succeeded.  Every result is written and flushed by then, so skipping the
     teardown loses nothing and keeps the documented exit code.
     """
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
+    flush_std_streams()
     os._exit(code)
 
 

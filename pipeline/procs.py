@@ -84,3 +84,19 @@ def alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def flush_std_streams() -> bool:
+    """Flush ``sys.stdout`` and ``sys.stderr`` as CPython does at exit before a process
+    leaves by ``os._exit``: a stream that is None (its descriptor was closed at start,
+    ``>&-``) or closed is skipped.  False where a flush failed (a reader that went away):
+    CPython then exits 120."""
+    ok = True
+    for stream in (sys.stdout, sys.stderr):
+        if stream is None or getattr(stream, "closed", False):
+            continue
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            ok = False
+    return ok

@@ -483,17 +483,19 @@ def child():
     pass
 
 if __name__ == "__main__":
-    ctx = multiprocessing.get_context("forkserver")
-    proc = ctx.Process(target=child)
-    proc.start()
-    proc.join()
+    if sys.argv[2:] != ["no-child"]:  # (under cProfile, __main__ is not this file)
+        ctx = multiprocessing.get_context("forkserver")
+        proc = ctx.Process(target=child)
+        proc.start()
+        proc.join()
     threading.Thread(target=late).start()
     pool = ThreadPoolExecutor(2)
     pool.submit(lambda: None).result()  # its idle threads wait on their queue
     atexit.register(handler)
     kept = tempfile.TemporaryDirectory()
-    assert list(Path(tempfile.gettempdir()).iterdir())  # the server's folder, and kept
-    sys.stdout.write("no newline yet")
+    assert list(Path(tempfile.gettempdir()).iterdir())  # kept, and the server's folder
+    if sys.stdout is not None:  # None where descriptor 1 was closed at start
+        sys.stdout.write("no newline yet")
     finish(int(sys.argv[1]))
     print("never")
 '''
@@ -508,3 +510,18 @@ if __name__ == "__main__":
         assert out.stdout == "no newline yet", out.stdout
         assert marks.read_text() == "thread\natexit\n"  # threads joined first, then atexit
         assert list(tmp.iterdir()) == []  # tempfile's and the fork server's folders removed
+    # stdout closed at start (`>&-`): skipped, as CPython skips it, not an AttributeError
+    marks.unlink()
+    out = subprocess.run([sys.executable, str(tmp_path / "s.py"), "0"], capture_output=True,
+                         text=True, timeout=60, env=dict(os.environ, TMPDIR=str(tmp)),
+                         preexec_fn=lambda: os.close(1))
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out
+    assert marks.read_text() == "thread\natexit\n"
+    # under a profiler the normal exit runs, so that it writes its results
+    marks.unlink()
+    prof = tmp_path / "s.prof"
+    out = subprocess.run([sys.executable, "-m", "cProfile", "-o", str(prof), str(tmp_path / "s.py"),
+                          "0", "no-child"], capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, TMPDIR=str(tmp)))
+    assert out.returncode == 0 and prof.stat().st_size > 0, out
+    assert marks.read_text() == "thread\natexit\n"
