@@ -215,12 +215,12 @@ class Ahead:
     def start(cls, dag: Dag, name: str, verbose: bool, force: bool, lock_fds: tuple):
         if os.environ.get("PIPELINE_AHEAD", "1") == "0":
             return None
-        module = codedeps.module_only(dag.stages[name].cmd)
-        if module is None or not codedeps.defines_only(
-                Path(dag.root).joinpath(*module.split(".")).with_suffix(".py")):
+        cmd = dag.stages[name].cmd
+        module = codedeps.module_only(cmd)
+        if module is None or not codedeps.defines_only(Path(dag.root) / codedeps.stage_module(cmd)):
             return None
         env = _stage_env(verbose, force)
-        exe = shutil.which(dag.stages[name].cmd.split()[0], path=env["PATH"])
+        exe = shutil.which(cmd.split()[0], path=env["PATH"])
         if exe is None:
             return None
         try:
