@@ -405,13 +405,12 @@ print(json.dumps({"told": told, "n": n, "again": again,
 
 def test_only_a_module_whose_import_runs_definitions_is_started_early(tmp_path):
     from conftest import ROOT
-    from pipeline.codedeps import defines_only, module_only
+    from pipeline.codedeps import defines_only, module_only, stage_module
 
     dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
     for name, body in dvc["stages"].items():  # every shipped stage qualifies
-        module = module_only(body["cmd"])
-        assert module is not None, name
-        assert defines_only(ROOT.joinpath(*module.split(".")).with_suffix(".py")), name
+        assert module_only(body["cmd"]) is not None, name
+        assert defines_only(ROOT / stage_module(body["cmd"])), name
     assert module_only("python -m stages.plan") == "stages.plan"
     for cmd in ("python -m stages.plan --fast", "python stages/plan.py", "python -m ../x",
                 "python -m", "bash -m stages.plan"):  # run as written
@@ -501,27 +500,24 @@ if __name__ == "__main__":
 '''
     (tmp_path / "s.py").write_text(script)
     tmp.mkdir()
-    for code in (0, 3):
+
+    def run(*python_args, **kw):
+        """The script run anew; then both marks are there: threads joined, then atexit."""
         marks.unlink(missing_ok=True)
-        out = subprocess.run([sys.executable, str(tmp_path / "s.py"), str(code)],
-                             capture_output=True, text=True, timeout=60,
-                             env=dict(os.environ, TMPDIR=str(tmp)))
+        out = subprocess.run([sys.executable, *python_args], capture_output=True, text=True,
+                             timeout=60, env=dict(os.environ, TMPDIR=str(tmp)), **kw)
+        assert marks.read_text() == "thread\natexit\n", out
+        return out
+
+    for code in (0, 3):
+        out = run(str(tmp_path / "s.py"), str(code))
         assert out.returncode == code, out
         assert out.stdout == "no newline yet", out.stdout
-        assert marks.read_text() == "thread\natexit\n"  # threads joined first, then atexit
         assert list(tmp.iterdir()) == []  # tempfile's and the fork server's folders removed
     # stdout closed at start (`>&-`): skipped, as CPython skips it, not an AttributeError
-    marks.unlink()
-    out = subprocess.run([sys.executable, str(tmp_path / "s.py"), "0"], capture_output=True,
-                         text=True, timeout=60, env=dict(os.environ, TMPDIR=str(tmp)),
-                         preexec_fn=lambda: os.close(1))
+    out = run(str(tmp_path / "s.py"), "0", preexec_fn=lambda: os.close(1))
     assert out.returncode == 0 and "Traceback" not in out.stderr, out
-    assert marks.read_text() == "thread\natexit\n"
     # under a profiler the normal exit runs, so that it writes its results
-    marks.unlink()
     prof = tmp_path / "s.prof"
-    out = subprocess.run([sys.executable, "-m", "cProfile", "-o", str(prof), str(tmp_path / "s.py"),
-                          "0", "no-child"], capture_output=True, text=True, timeout=60,
-                         env=dict(os.environ, TMPDIR=str(tmp)))
+    out = run("-m", "cProfile", "-o", str(prof), str(tmp_path / "s.py"), "0", "no-child")
     assert out.returncode == 0 and prof.stat().st_size > 0, out
-    assert marks.read_text() == "thread\natexit\n"
