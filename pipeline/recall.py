@@ -144,6 +144,34 @@ class Model:
         s, g = self._check_batch(starts, goals)
         return self._blas_paths(s, g, self._stacked, self.experts, chunk, threads)
 
+    def try_order(self, starts, goals) -> np.ndarray:
+        """(n, K): the order in which :meth:`plan` tries the experts' candidates for each
+        query: by the gate's scores, highest first, or without a gate by the lengths of
+        the experts' top levels, shortest first (a NaN last, ties by index).  Computed
+        here with numpy, so two near-equal keys may order apart from the compiled
+        kernel's by float rounding.  What it is for: telling the queries the first try
+        answers from those that cost more tries (bench/suite.py)."""
+        s, g = self._check_batch(starts, goals)
+        n, k = len(s), self.experts
+        if k == 1:
+            return np.zeros((n, 1), dtype=np.int64)
+        if self._use_gate:
+            h = np.hstack([s, g])
+            layers = self._fold_gate()
+            for i, (w, b) in enumerate(layers):
+                h = h @ w[0] + b[0]
+                if i < len(layers) - 1:
+                    h = np.maximum(h, 0)
+            keys = -h.astype(np.float64)
+        else:
+            top = 0
+            while 2 ** (top + 1) - 1 <= self.m_e and top < self.depth:
+                top += 1
+            coarse = self.candidates(s, g)[:, :, ::2 ** (self.depth - top)].astype(np.float64)
+            keys = np.linalg.norm(np.diff(coarse, axis=2), axis=3).sum(axis=2)
+        keys = np.where(np.isnan(keys), np.inf, keys)
+        return np.argsort(keys, axis=1, kind="stable")
+
     def _blas_paths(self, s, g, stacked, e, chunk=1024, threads=None):
         threads = threads or os.cpu_count() or 1
         n = len(s)

@@ -263,6 +263,23 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     assert not free[~verified].any() and verified[~one].all() and not free[~one].any()
     for i in np.flatnonzero(~one):
         assert _points_are_recalls(model, out[i])
+    # the order of the tries, as Model.try_order reports it: the answer is the first clear
+    # candidate in that order (with and without a gate)
+    _assert_first_clear_in_try_order(model, s, g, free, chosen)
+    _, _, bare_chosen = bare.plan(s, g, adaptive=False)
+    _assert_first_clear_in_try_order(bare, s, g, free, bare_chosen)
+
+
+def _assert_first_clear_in_try_order(model, s, g, free, chosen):
+    """free (n, K): each expert's full candidate clear.  Where any is, plan's answer is the
+    first of them in try_order's order (up to 2 of the queries apart: two near-equal keys
+    may order apart by float rounding, numpy against the compiled kernel)."""
+    order = model.try_order(s, g)
+    assert order.shape == free.shape and (np.sort(order, axis=1) == np.arange(free.shape[1])).all()
+    some = free.any(axis=1)
+    first = np.array([o[f[o]][0] for o, f in zip(order[some], free[some])])
+    assert (first != chosen[some]).sum() <= 2
+    assert (order[:, 0] != order[0, 0]).any()  # the order depends on the query
 
 
 def _check_adaptive(model, s, g, full, full_ok, full_chosen, saves=True):
