@@ -16,3 +16,63 @@ def copy_run(root: Path, ws: Path, names) -> None:
             shutil.copytree(src, ws / name, symlinks=True)
         elif src.exists():
             shutil.copy2(src, ws / name)
+
+
+def eval_queries(ws: Path, dim: int):
+    """The evaluation's own queries of a finished workspace: the first and last points of
+    every row of ``reports/evaluate.parquet`` (float32 starts and goals, (n, dim) each)."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    rec = pq.read_table(ws / "reports" / "evaluate.parquet", columns=["recalled"]).column(0)
+    paths = [np.asarray(r, float).reshape(-1, dim) for r in rec.to_pylist()]
+    return (np.array([p[0] for p in paths], np.float32).reshape(-1, dim),
+            np.array([p[-1] for p in paths], np.float32).reshape(-1, dim))
+
+
+def tiled(starts, goals, n: int = 20_000):
+    """The queries repeated to about ``n`` (the evaluate stage's batch size), in order."""
+    import numpy as np
+
+    reps = max(1, n // max(len(starts), 1))
+    return np.repeat(starts, reps, axis=0), np.repeat(goals, reps, axis=0)
+
+
+def batch_rounds(workspaces, rounds: int = 8, n: int = 20_000) -> dict:
+    """Batched verified recall (``Model.plan``) on finished workspaces, measured again side
+    by side: each workspace's evaluation queries tiled to ``n``, one batch per workspace
+    in turn, for ``rounds`` rounds spread over time, the best of each kept (a burst of
+    the shared machine's neighbour spoils a round, not every round; the evaluate stage's
+    own figure is one batch, at whatever moment the stage ran).
+
+    Also the queries the first try answers (the expert recall tries first,
+    ``Model.try_order``, gives a clear path): their share and, measured the same way, the
+    rate of a batch of them alone: what recall would reach if every query were answered
+    at the first try (a perfect gate and experts), the ceiling of the rate at this
+    depth and width.  Per workspace name: {"batch_best_paths_per_s", "first_try_share",
+    "first_try_paths_per_s" (None where no query is)}."""
+    import time
+
+    from pipeline.recall import load_model
+
+    cases = []
+    for ws in workspaces:
+        model = load_model(ws / "models" / "lmln")
+        s, g = eval_queries(ws, model.dim)
+        _, ok, chosen = model.plan(s, g)
+        first = ok & (chosen == model.try_order(s, g)[:, 0])
+        sets = [tiled(s, g, n)] + ([tiled(s[first], g[first], n)] if first.any() else [])
+        for bs, bg in sets:
+            model.plan(bs[:1000], bg[:1000])  # warm-up
+        cases.append((ws.name, model, sets, float(first.mean())))
+    best = {name: [0.0] * len(sets) for name, _, sets, _ in cases}
+    for _ in range(rounds):
+        for name, model, sets, _ in cases:
+            for i, (bs, bg) in enumerate(sets):
+                t0 = time.perf_counter()
+                model.plan(bs, bg)
+                best[name][i] = max(best[name][i], len(bs) / (time.perf_counter() - t0))
+        time.sleep(0.2)
+    return {name: {"batch_best_paths_per_s": best[name][0], "first_try_share": share,
+                   "first_try_paths_per_s": best[name][1] if len(sets) > 1 else None}
+            for name, _, sets, share in cases}

@@ -20,19 +20,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchlib import eval_queries  # noqa: E402
 from pipeline.fastpath import _segments_hit  # noqa: E402
 from pipeline.recall import load_model  # noqa: E402
-
-
-def queries(ws: Path, dim: int):
-    rec = pq.read_table(ws / "reports/evaluate.parquet", columns=["recalled"]).column(0).to_pylist()
-    paths = [np.asarray(r, float).reshape(-1, dim) for r in rec]
-    return (np.array([p[0] for p in paths], np.float32),
-            np.array([p[-1] for p in paths], np.float32))
 
 
 def networks_run(model, path) -> int:
@@ -93,7 +86,7 @@ def main(argv):
     print("|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         model = load_model(root / name / "models/lmln")
-        s, g = queries(root / name, model.dim)
+        s, g = eval_queries(root / name, model.dim)
         full, full_ok, full_e = model.plan(s, g, adaptive=False)
         ad, ad_ok, ad_e = model.plan(s, g)
         same = full_ok & ad_ok & (full_e == ad_e)

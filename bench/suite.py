@@ -19,6 +19,13 @@ the training time (the last training's, where the run grew the pairs or the widt
 pairs and hidden units the run ended with (more than sample.n_pairs and train.hidden_units
 where it grew them: run.max_pairs, run.max_hidden_units) and the whole run's seconds.  The last line is the rows as JSON.
 
+The batch rate comes twice: the evaluate stage's own (one batch of 20,000, at whatever
+moment the stage ran: on this shared 2-core machine one figure can be half the next), then,
+after every layout has run, the best of ``--batch-rounds`` (8) rounds with all layouts side by
+side.  Beside it, the share of queries that the first expert recall tries answers, and the
+batch rate of those queries alone: the rate with a perfect gate and perfect experts, the
+ceiling at the layout's depth and width (bench/benchlib.py: batch_rounds).
+
 ``--keep DIR`` keeps the workspaces; ``--retime DIR`` reruns only the evaluate
 stage in each kept workspace (`pipeline run evaluate --single --force`) with the
 current code copied in: on the kept data and models, the wall-clock figures are
@@ -127,13 +134,48 @@ def _finish(name: str, ws: Path, env_file: Path, args: list) -> dict:
             "pairs": params["sample"]["n_pairs"], "hidden_units": params["train"]["hidden_units"]}
 
 
+# measured in a process of its own, with the snapshot's code (the workspaces' own)
+_BATCH_CHILD = """
+import json, sys
+from pathlib import Path
+sys.path[:0] = [sys.argv[1], sys.argv[2]]
+from benchlib import batch_rounds
+print(json.dumps(batch_rounds([Path(p) for p in sys.argv[4:]], int(sys.argv[3]))))
+"""
+
+
+def batch_pass(code: Path, workspaces, rounds: int) -> dict:
+    """The batch rates measured again, all layouts side by side (:func:`benchlib.batch_rounds`)."""
+    if rounds <= 0 or not workspaces:
+        return {}
+    proc = subprocess.run([sys.executable, "-c", _BATCH_CHILD, str(code), str(ROOT / "bench"),
+                           str(rounds), *map(str, workspaces)], capture_output=True, text=True)
+    if proc.returncode != 0:
+        print(f"batch pass failed: {proc.stderr.strip()[-2000:]}", file=sys.stderr)
+        return {}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def _pct(v):
     return "-" if v is None else f"{v * 100:.1f}%"
 
 
+def _batch(r) -> str:
+    best = r.get("batch_best_paths_per_s")
+    return f"{r['batch_paths_per_s']:,.0f}" + ("" if best is None else f"; {best:,.0f}")
+
+
+def _first(r) -> str:
+    if r.get("first_try_share") is None:
+        return "-"
+    rate = r.get("first_try_paths_per_s")
+    return f"{r['first_try_share'] * 100:.1f}%, " + ("-" if rate is None else f"{rate:,.0f}")
+
+
 def table(rows) -> str:
     head = ("| layout | dim | depth | queries | oracle | raw | repaired | length ratio | verified us "
-            "(p95) | RRT us | speed-up | batch paths/s | train s | failures | pairs, units (run s) |")
+            "(p95) | RRT us | speed-up | batch paths/s (run; best of rounds) | first try: share, "
+            "paths/s | train s | failures | pairs, units (run s) |")
     out = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         if "error" in r:
@@ -143,7 +185,7 @@ def table(rows) -> str:
         out.append(f"| {r['layout']} | {r['dim']} | {r['depth']} | {r['queries']} | {_pct(r['oracle'])} | "
                    f"{_pct(r['raw'])} | {_pct(r['repaired'])} | {r['length_ratio']:.3f} | "
                    f"{r['verified_us']:.1f} ({r['verified_p95_us']:.0f}) | {r['rrt_us']:.0f} | "
-                   f"x{r['speedup']:.0f} | {r['batch_paths_per_s']:,.0f} | {r['train_s']:.1f} | {why} | "
+                   f"x{r['speedup']:.0f} | {_batch(r)} | {_first(r)} | {r['train_s']:.1f} | {why} | "
                    f"{r.get('pairs', 0):,}, {r.get('hidden_units', '?')} ({r['pipeline_s']:.0f}) |")
     return "\n".join(out)
 
@@ -159,6 +201,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=None,
                     help="generate the suite's layouts with this seed (held-out layouts; the "
                          "shipped ones then do not run)")
+    ap.add_argument("--batch-rounds", type=int, default=8,
+                    help="rounds of the batch rates measured again at the end, all layouts side "
+                         "by side (0: only the evaluate stage's own figure)")
     ap.add_argument("--env", nargs="+", metavar="FILE",
                     help="measure on these environment files instead of the suite")
     args = ap.parse_args()
@@ -196,6 +241,10 @@ def main() -> None:
                      f"({', '.join(n for n, _ in cases if not args.only or n in args.only)}); "
                      f"it holds {', '.join(kept) or 'none'}: pass the --seed, --env or --only "
                      f"of the run that kept them")
+        again = batch_pass(code, [base / r["layout"] for r in rows if "error" not in r],
+                           args.batch_rounds)
+        for r in rows:
+            r.update(again.get(r["layout"], {}))
     text = table(rows)
     print(text)
     out = ROOT / args.out
