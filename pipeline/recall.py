@@ -161,13 +161,16 @@ class Model:
             for i, (w, b) in enumerate(layers):
                 h = h @ w[0] + b[0]
                 if i < len(layers) - 1:
-                    h = np.maximum(h, 0)
+                    h = np.where(h > 0, h, 0)  # as the kernel's ReLU: a NaN becomes 0
             keys = -h.astype(np.float64)
         else:
             top = 0
             while 2 ** (top + 1) - 1 <= self.m_e and top < self.depth:
                 top += 1
-            coarse = self.candidates(s, g)[:, :, ::2 ** (self.depth - top)].astype(np.float64)
+            # only the top levels, as the kernel recalls them to order the experts (the
+            # points between the strided ones stay unset)
+            paths = self._blas_paths(s, g, self._stacked[:top], k)
+            coarse = paths[:, :, ::2 ** (self.depth - top)].astype(np.float64)
             keys = np.linalg.norm(np.diff(coarse, axis=2), axis=3).sum(axis=2)
         keys = np.where(np.isnan(keys), np.inf, keys)
         return np.argsort(keys, axis=1, kind="stable")

@@ -253,7 +253,8 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
                  env_json=model.env_json, experts=model.experts,
                  expert_nodes=model.expert_nodes, out_scale=model.out_scale)
     assert not bare._use_gate
-    unanswered += _check_adaptive(bare, s, g, *bare.plan(s, g, adaptive=False), saves=False)
+    bare_full = bare.plan(s, g, adaptive=False)
+    unanswered += _check_adaptive(bare, s, g, *bare_full, saves=False)
     assert unanswered > 0  # the fallback to the full hierarchy's answer was exercised
     assert np.array_equal(verified, ~collides(out.astype(float), model.env))
     free = ~collides(cand.reshape(-1, *cand.shape[2:]).astype(float), model.env).reshape(cand.shape[:2])
@@ -266,8 +267,20 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     # the order of the tries, as Model.try_order reports it: the answer is the first clear
     # candidate in that order (with and without a gate)
     _assert_first_clear_in_try_order(model, s, g, free, chosen)
-    _, _, bare_chosen = bare.plan(s, g, adaptive=False)
-    _assert_first_clear_in_try_order(bare, s, g, free, bare_chosen)
+    _assert_first_clear_in_try_order(bare, s, g, free, bare_full[2])
+    # ties go by index, in the kernel and in try_order: expert 1 a twin of expert 0
+    e = model.m_e
+    twin_layers = [(w.copy(), b.copy()) for w, b in model.layers]
+    for w, b in twin_layers:
+        w[e:2 * e], b[e:2 * e] = w[:e], b[:e]
+    scale = np.asarray(model.out_scale).copy()
+    scale[e:2 * e] = scale[:e]
+    twin = Model(model.depth, model.dim, model.low, model.high, twin_layers, card=model.card,
+                 env_json=model.env_json, experts=model.experts,
+                 expert_nodes=model.expert_nodes, out_scale=scale)
+    order = twin.try_order(s, g)
+    assert (np.argmax(order == 0, axis=1) < np.argmax(order == 1, axis=1)).all()
+    assert not (twin.plan(s, g, adaptive=False)[2] == 1).any()
 
 
 def _assert_first_clear_in_try_order(model, s, g, free, chosen):
