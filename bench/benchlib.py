@@ -43,27 +43,36 @@ def batch_rounds(workspaces, rounds: int = 8, n: int = 20_000) -> dict:
     by side: each workspace's evaluation queries tiled to ``n``, one batch per workspace
     in turn, for ``rounds`` rounds spread over time, the best of each kept (a burst of
     the shared machine's neighbour spoils a round, not every round; the evaluate stage's
-    own figure is one batch, at whatever moment the stage ran).
+    own figure is the best of up to 10 batches back to back within about 2 s, at
+    whatever moment the stage ran).
 
-    Also the queries the first try answers (the expert recall tries first,
-    ``Model.try_order``, gives a clear path): their share and, measured the same way, the
-    rate of a batch of them alone: what recall would reach if every query were answered
-    at the first try (a perfect gate and experts), the ceiling of the rate at this
-    depth and width.  Per workspace name: {"batch_best_paths_per_s", "first_try_share",
-    "first_try_paths_per_s" (None where no query is)}."""
+    Also the queries that the first try answers (the first expert in
+    ``Model.try_order`` gives a clear path): their share and, measured the same way, the
+    rate of a batch of them alone.  An optimistic bound on what a better gate could
+    reach: those are also the easier queries (a query that needs a later try lies near
+    obstacles, where its adaptive recall runs more networks and its check more
+    segments, whichever expert answers it).  Per workspace name: {"batch_best_paths_per_s",
+    "first_try_share", "first_try_paths_per_s" (None where no query is)}, or {"error":
+    message} for a workspace that could not be measured."""
     import time
 
     from pipeline.recall import load_model
 
-    cases = []
+    cases, out = [], {}
     for ws in workspaces:
-        model = load_model(ws / "models" / "lmln")
-        s, g = eval_queries(ws, model.dim)
-        _, ok, chosen = model.plan(s, g)
-        first = ok & (chosen == model.try_order(s, g)[:, 0])
-        sets = [tiled(s, g, n)] + ([tiled(s[first], g[first], n)] if first.any() else [])
-        for bs, bg in sets:
-            model.plan(bs[:1000], bg[:1000])  # warm-up
+        try:
+            model = load_model(ws / "models" / "lmln")
+            s, g = eval_queries(ws, model.dim)
+            if not len(s):
+                raise ValueError("no evaluation queries")
+            _, ok, chosen = model.plan(s, g)
+            first = ok & (chosen == model.try_order(s, g)[:, 0])
+            sets = [tiled(s, g, n)] + ([tiled(s[first], g[first], n)] if first.any() else [])
+            for bs, bg in sets:
+                model.plan(bs[:1000], bg[:1000])  # warm-up
+        except Exception as exc:  # one broken workspace leaves the others' figures
+            out[ws.name] = {"error": f"{type(exc).__name__}: {exc}"}
+            continue
         cases.append((ws.name, model, sets, float(first.mean())))
     best = {name: [0.0] * len(sets) for name, _, sets, _ in cases}
     for _ in range(rounds):
@@ -73,6 +82,7 @@ def batch_rounds(workspaces, rounds: int = 8, n: int = 20_000) -> dict:
                 model.plan(bs, bg)
                 best[name][i] = max(best[name][i], len(bs) / (time.perf_counter() - t0))
         time.sleep(0.2)
-    return {name: {"batch_best_paths_per_s": best[name][0], "first_try_share": share,
-                   "first_try_paths_per_s": best[name][1] if len(sets) > 1 else None}
-            for name, _, sets, share in cases}
+    for name, _, sets, share in cases:
+        out[name] = {"batch_best_paths_per_s": best[name][0], "first_try_share": share,
+                     "first_try_paths_per_s": best[name][1] if len(sets) > 1 else None}
+    return out

@@ -19,12 +19,13 @@ the training time (the last training's, where the run grew the pairs or the widt
 pairs and hidden units the run ended with (more than sample.n_pairs and train.hidden_units
 where it grew them: run.max_pairs, run.max_hidden_units) and the whole run's seconds.  The last line is the rows as JSON.
 
-The batch rate comes twice: the evaluate stage's own (one batch of 20,000, at whatever
-moment the stage ran: on this shared 2-core machine one figure can be half the next), then,
-after every layout has run, the best of ``--batch-rounds`` (8) rounds with all layouts side by
-side.  Beside it, the share of queries that the first expert recall tries answers, and the
-batch rate of those queries alone: the rate with a perfect gate and perfect experts, the
-ceiling at the layout's depth and width (bench/benchlib.py: batch_rounds).
+The batch rate comes twice: the evaluate stage's own (the best of up to 10 batches of 20,000
+back to back, within about 2 s, at whatever moment the stage ran: on this shared 2-core
+machine one stage's figure can be half the next's), then, after every layout has run, the
+best of ``--batch-rounds`` (8) rounds with all layouts side by side.  Beside it, the share
+of queries that the first expert recall tries answers, and the batch rate of those queries
+alone: an optimistic bound on what a better gate could reach, since those are also the
+easier queries (bench/benchlib.py: batch_rounds).
 
 ``--keep DIR`` keeps the workspaces; ``--retime DIR`` reruns only the evaluate
 stage in each kept workspace (`pipeline run evaluate --single --force`) with the
@@ -78,6 +79,8 @@ def snapshot(base: Path) -> Path:
         shutil.copytree(ROOT / d, code / d, ignore=shutil.ignore_patterns("__pycache__"))
     for f in ("dvc.yaml", "params.yaml"):
         shutil.copy(ROOT / f, code / f)
+    (code / "bench").mkdir()
+    shutil.copy(ROOT / "bench" / "benchlib.py", code / "bench")  # for the batch pass
     return code
 
 
@@ -144,16 +147,26 @@ print(json.dumps(batch_rounds([Path(p) for p in sys.argv[4:]], int(sys.argv[3]))
 """
 
 
-def batch_pass(code: Path, workspaces, rounds: int) -> dict:
-    """The batch rates measured again, all layouts side by side (:func:`benchlib.batch_rounds`)."""
+def batch_pass(code: Path, workspaces, rounds: int, timeout: float = 1800) -> dict:
+    """The batch rates measured again, all layouts side by side (:func:`benchlib.batch_rounds`,
+    in a process of its own with the snapshot's code).  A failure is reported on stderr
+    and leaves the table with the evaluate stage's figures ({} back)."""
     if rounds <= 0 or not workspaces:
         return {}
-    proc = subprocess.run([sys.executable, "-c", _BATCH_CHILD, str(code), str(ROOT / "bench"),
-                           str(rounds), *map(str, workspaces)], capture_output=True, text=True)
-    if proc.returncode != 0:
-        print(f"batch pass failed: {proc.stderr.strip()[-2000:]}", file=sys.stderr)
+    try:
+        proc = subprocess.run([sys.executable, "-c", _BATCH_CHILD, str(code), str(code / "bench"),
+                               str(rounds), *map(str, workspaces)], capture_output=True,
+                              text=True, timeout=timeout)
+        if proc.returncode != 0:
+            raise RuntimeError(proc.stderr.strip()[-2000:] or f"exit {proc.returncode}")
+        again = json.loads(proc.stdout.strip().splitlines()[-1])
+    except (subprocess.TimeoutExpired, RuntimeError, IndexError, ValueError) as exc:
+        print(f"batch pass: no figures ({type(exc).__name__}: {exc})", file=sys.stderr)
         return {}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    for name, r in again.items():
+        if "error" in r:
+            print(f"batch pass: {name}: {r['error']}", file=sys.stderr)
+    return {name: r for name, r in again.items() if "error" not in r}
 
 
 def _pct(v):
@@ -190,6 +203,13 @@ def table(rows) -> str:
     return "\n".join(out)
 
 
+def _rounds(text: str) -> int:
+    n = int(text)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, not {n}")
+    return n
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--only", nargs="*", help="only these layouts (names as in the table)")
@@ -201,7 +221,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=None,
                     help="generate the suite's layouts with this seed (held-out layouts; the "
                          "shipped ones then do not run)")
-    ap.add_argument("--batch-rounds", type=int, default=8,
+    ap.add_argument("--batch-rounds", type=_rounds, default=8,
                     help="rounds of the batch rates measured again at the end, all layouts side "
                          "by side (0: only the evaluate stage's own figure)")
     ap.add_argument("--env", nargs="+", metavar="FILE",
