@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 import traceback
 from pathlib import Path
@@ -48,6 +49,12 @@ class _Group(click.Group):
             _exit(interrupt_exit_code(exc))
         except click.exceptions.Exit as exc:
             _exit(exc.exit_code)
+        except click.exceptions.NoSuchOption as exc:
+            if re.fullmatch(r"-\.?\d[\d.eE+-]*", exc.option_name or ""):  # a negative number
+                exc.message = (f"No such option '{exc.option_name}': a point is one "
+                               f"comma-separated value, e.g. --start -0.8,0.8 (a negative "
+                               f"number after a space reads as an option)")
+            raise  # click prints it and exits 2
         except click.ClickException:
             raise  # usage errors: click prints them and exits 2
         _exit(0)

@@ -186,6 +186,8 @@ def test_recall_rejects_points_outside_or_in_obstacles(finished, tmp_path):
     assert out.returncode == 2 and "comma-separated numbers" in out.stderr
     out = ws2d.cli("recall", "--start", "-0.8,0.8,0", "--goal", "0.8,-0.8")
     assert out.returncode == 2 and "expected 2 coordinates" in out.stderr
+    out = ws2d.cli("recall", "--start", "0.3", "-0.3", "--goal", "0.8,-0.8")  # a space, not a comma
+    assert out.returncode == 2 and "one comma-separated value, e.g. --start -0.8,0.8" in out.stderr
 
 
 def test_curves_plot_child_draws_the_same_bytes_and_a_failed_child_falls_back(monkeypatch):
