@@ -45,17 +45,14 @@ def child(code: Path, ws: Path, out: Path) -> None:
 
     import numba
     import numpy as np
-    import polars as pl
+    from benchlib import eval_queries, tiled
 
     from pipeline.recall import load_model
 
     model = load_model(ws / "models" / "lmln")
-    rows = pl.read_parquet(ws / "reports" / "evaluate.parquet")["recalled"].to_list()
-    starts = np.array([r[0] for r in rows])
-    goals = np.array([r[-1] for r in rows])
+    starts, goals = eval_queries(ws, model.dim)
     paths, verified, expert = model.plan(starts, goals)
-    reps = max(1, BATCH // len(starts))
-    big_s, big_g = np.repeat(starts, reps, axis=0), np.repeat(goals, reps, axis=0)
+    big_s, big_g = tiled(starts, goals, BATCH)
     rates = []
     for threads in (2, 1):
         numba.set_num_threads(threads)
