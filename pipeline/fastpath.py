@@ -394,7 +394,8 @@ def _segments_hit(v, first, last, step, box_lo, box_hi, sph_c, sph_r2, margin=0.
         if sph_c.shape[0]:
             dd = 0.0
             for i in range(dim):
-                dd += (v[e, i] - v[k, i]) ** 2
+                w = v[e, i] - v[k, i]
+                dd += w * w
             for o in range(sph_c.shape[0]):
                 t = 0.0
                 if dd > 0.0:
@@ -404,8 +405,13 @@ def _segments_hit(v, first, last, step, box_lo, box_hi, sph_c, sph_r2, margin=0.
                     t = min(1.0, max(0.0, t))
                 s = 0.0
                 for i in range(dim):
-                    s += (v[k, i] + t * (v[e, i] - v[k, i]) - sph_c[o, i]) ** 2
-                r2 = sph_r2[o] if margin == 0.0 else (np.sqrt(sph_r2[o]) + margin) ** 2
+                    w = v[k, i] + t * (v[e, i] - v[k, i]) - sph_c[o, i]
+                    s += w * w
+                if margin == 0.0:
+                    r2 = sph_r2[o]
+                else:
+                    rm = np.sqrt(sph_r2[o]) + margin
+                    r2 = rm * rm
                 if s <= r2:
                     return True
     return False
@@ -777,7 +783,7 @@ class Obstacles:
         self.box_lo = np.asarray([b.low for b in boxes], dtype=np.float64).reshape(-1, dim)
         self.box_hi = np.asarray([b.high for b in boxes], dtype=np.float64).reshape(-1, dim)
         self.sph_c = np.asarray([s.center for s in spheres], dtype=np.float64).reshape(-1, dim)
-        self.sph_r2 = np.asarray([s.radius ** 2 for s in spheres], dtype=np.float64)
+        self.sph_r2 = np.asarray([s.radius * s.radius for s in spheres], dtype=np.float64)
 
     def args(self):
         return self.low, self.high, self.box_lo, self.box_hi, self.sph_c, self.sph_r2

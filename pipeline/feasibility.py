@@ -48,8 +48,8 @@ def _classify(env: Environment, clo, chi):
             c = np.asarray(o.center)
             far = np.maximum(np.abs(clo - c), np.abs(chi - c))
             near = np.clip(c, clo, chi) - c
-            fully_blocked |= np.sum(far**2, axis=-1) <= o.radius**2
-            touched |= np.sum(near**2, axis=-1) <= o.radius**2
+            fully_blocked |= np.sum(far * far, axis=-1) <= o.radius * o.radius
+            touched |= np.sum(near * near, axis=-1) <= o.radius * o.radius
     return fully_blocked, touched
 
 

@@ -71,7 +71,8 @@ class Sphere:
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         pts = np.atleast_2d(points)
-        return np.sum((pts - np.asarray(self.center)) ** 2, axis=-1) <= self.radius**2
+        off = pts - np.asarray(self.center)
+        return np.sum(off * off, axis=-1) <= self.radius * self.radius
 
     def segments_hit(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Exact test: is the closest point of segment p->q within the radius?"""
@@ -83,7 +84,8 @@ class Sphere:
             t = np.where(dd > 0, np.sum((c - p) * d, axis=1) / dd, 0.0)
         t = np.clip(t, 0.0, 1.0)
         closest = p + t[:, None] * d
-        return np.sum((closest - c) ** 2, axis=1) <= self.radius**2
+        off = closest - c
+        return np.sum(off * off, axis=1) <= self.radius * self.radius
 
     def to_json(self) -> dict:
         return {"sphere": {"center": list(self.center), "radius": self.radius}}
@@ -147,7 +149,9 @@ def make_point_checker(obstacles, dim: int):
                 if a0 <= x0 <= b0 and a1 <= x1 <= b1:
                     return False
             for c0, c1, r2 in spheres2:
-                if (x0 - c0) ** 2 + (x1 - c1) ** 2 <= r2:
+                e0 = x0 - c0
+                e1 = x1 - c1
+                if e0 * e0 + e1 * e1 <= r2:
                     return False
             return True
 
@@ -164,7 +168,8 @@ def make_point_checker(obstacles, dim: int):
         for c, r2 in spheres:
             s = 0.0
             for i in rng:
-                s += (xs[i] - c[i]) ** 2
+                e = xs[i] - c[i]
+                s += e * e
             if s <= r2:
                 return False
         return True
@@ -216,7 +221,8 @@ def make_segment_checker(obstacles, dim: int):
                     t = 0.0
                 s = 0.0
                 for i in rng:
-                    s += (p[i] + t * d[i] - c[i]) ** 2
+                    e = p[i] + t * d[i] - c[i]
+                    s += e * e
                 if s <= r2:
                     return False
         return True

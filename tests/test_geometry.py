@@ -125,3 +125,37 @@ def test_point_at_fraction_endpoints_and_zero_length():
     pts = point_at_fraction(path, [0, 0.25, 0.5, 0.75, 1])
     assert np.allclose(pts, [[0, 0], [0.5, 0], [1, 0], [1, 0.5], [1, 1]])
     assert np.allclose(point_at_fraction(np.array([[2.0, 2.0], [2.0, 2.0]]), [0.5]), [[2, 2]])
+
+
+def _pow_rounds_differently(n=200_000, seed=0, keep=40):
+    """Radii whose square by ``r ** 2`` (libm pow) is not the product ``r * r`` (about one
+    radius in 1,200 here)."""
+    rng = np.random.default_rng(seed)
+    return [r for r in rng.uniform(0.01, 1.2, n).tolist() if r ** 2 != r * r][:keep]
+
+
+def test_every_checker_squares_the_same_way_on_a_sphere_surface():
+    """A point exactly on a sphere's surface touches it (obstacles are closed) for the numpy
+    tests, the plain-Python OMPL checkers and the compiled kernels alike.  Found by the
+    Hypothesis test above: with r = 0.22836714253261986, ``r ** 2`` is one unit in the last
+    place above ``r * r``, and checkers that squared one way or the other disagreed."""
+    from types import SimpleNamespace
+
+    from pipeline.fastpath import Obstacles
+
+    radii = [0.22836714253261986] + _pow_rounds_differently()
+    assert len(radii) > 10  # the case this guards must occur in the sample
+    for r in radii:
+        s = Sphere((0.0, 0.0), r)
+        p = np.array([0.0, r])
+        a, b = np.array([-1.0, r]), np.array([1.0, r])  # tangent at p
+        assert s.contains(p[None])[0], r
+        assert s.segments_hit(a[None], b[None])[0], r
+        assert not make_point_checker([s], 2)(p.tolist()), r
+        assert not make_segment_checker([s], 2)(a.tolist(), b.tolist()), r
+        s3 = Sphere((0.0, 0.0, 0.0), r)
+        assert not make_point_checker([s3], 3)([0.0, r, 0.0]), r
+        assert not make_segment_checker([s3], 3)([-1.0, r, 0.0], [1.0, r, 0.0]), r
+        env = SimpleNamespace(dimension=2, obstacles=[s],
+                              bounds=SimpleNamespace(low=(-2.0, -2.0), high=(2.0, 2.0)))
+        assert not Obstacles(env).paths_free(np.array([[a, b]]))[0], r
