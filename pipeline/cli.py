@@ -238,18 +238,23 @@ def _point(text: str, name: str):
 @click.option("--full-depth", is_flag=True,
               help="Run every network of the hierarchy (the paper's recall) instead of "
                    "straightening the spans whose chord keeps the environment's clearance.")
-def recall(model_dir, start, goal, as_json, repair, full_depth):
+@click.option("--no-stitch", is_flag=True,
+              help="Where no candidate is clear, do not split the query at a network's "
+                   "midpoint and answer its halves as queries of their own.")
+def recall(model_dir, start, goal, as_json, repair, full_depth, no_stitch):
     """Recall a whole path from the trained networks, in microseconds, verified exactly
     against the obstacles: prints the path, then (on stderr) whether it is collision-free.
 
     Recall is adaptive: a span of the path whose straight chord keeps the environment's
     inflation clear of every obstacle is left straight, and the networks below it are
-    not run (--full-depth runs them all)."""
+    not run (--full-depth runs them all).  Where no expert's candidate (nor a mix of
+    them) is clear, the query is split at an expert's midpoint and each half recalled as a
+    query of its own, one level shallower (--no-stitch: not)."""
     from .recall import load_model
 
     model = load_model(Path(model_dir))
     s, g = _point(start, "start"), _point(goal, "goal")
-    path, verified = model.recall_checked(s, g, adaptive=not full_depth)
+    path, verified = model.recall_checked(s, g, adaptive=not full_depth, stitch=not no_stitch)
     how = "network" if verified else "none"
     if not verified and repair:
         path, how = _repair_one(model, path)

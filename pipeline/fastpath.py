@@ -39,6 +39,7 @@ from numba.extending import intrinsic
 
 MAX_MIXES = 64  # choices of experts above the last expert level that _mixed tries (K at 2 levels)
 PLAN_BLOCK = 64  # queries per block of _plan_many: each block allocates its scratch once
+STITCHED = -2  # the expert of an answer stitched from two halves (_stitch); -1: a mix
 LANES = 8  # floats per vector of _layer (256 bits: AVX2, or two NEON registers)
 RUN = 4  # vectors of outputs that _layer accumulates at once (32 outputs)
 
@@ -666,20 +667,94 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     return best, False
 
 
+@njit(cache=True, nogil=True, _nrt=False)
+def _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
+            box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work, swork):
+    """After :func:`_answer` found no clear path for start -> goal (``cand`` then holds
+    every expert's full candidate): split the query at a network's midpoint and answer
+    each half afresh, as a query of its own, one level shallower (2^(d-1) + 1 points
+    each, so the stitched path has the 2^d + 1 points of any answer).  The midpoints
+    are the experts' level-1 points, in the order the experts were tried; a midpoint
+    outside the bounds or in an obstacle is passed over.  Only networks and the exact
+    check are involved: each half is the whole recall (gate, experts, mixes) on a
+    shorter query, whose route is less often ambiguous than the whole one's.  True (out
+    holds the stitched path, checked exactly, half by half) or False (out unchanged).
+
+    ``swork``: :func:`_stitch_scratch`."""
+    h0, h1, x, pts64, open_, keys, order = work
+    cand2, first, second, tried = swork
+    m = out.shape[0] - 1
+    half = m // 2
+    dim = out.shape[1]
+    for r in range(n_experts):
+        tried[r] = order[r]  # the halves' answers reorder ``order``
+    hwork = (h0, h1, x, pts64[:half + 1], open_[:half + 1], keys, order)
+    for r in range(n_experts):
+        e = tried[r]
+        usable = True
+        for q in range(r):  # the same point as an earlier expert's: tried already
+            same = True
+            for c in range(dim):
+                if cand[tried[q], half, c] != cand[e, half, c]:
+                    same = False
+                    break
+            if same:
+                usable = False
+                break
+        for c in range(dim):
+            v = cand[e, half, c]
+            if not (low[c] <= v <= high[c]):  # NaN too
+                usable = False
+            pts64[0, c] = v
+            pts64[1, c] = v
+        if not usable or _segments_hit(pts64, 0, 1, 1, box_lo, box_hi, sph_c, sph_r2):
+            continue
+        mid = cand[e, half]
+        if not _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth - 1, start, mid, low, high,
+                       box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand2, first, hwork)[1]:
+            continue
+        if not _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth - 1, mid, goal, low, high,
+                       box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand2, second, hwork)[1]:
+            continue
+        for v in range(half + 1):
+            for c in range(dim):
+                out[v, c] = first[v, c]
+                out[half + v, c] = second[v, c]
+        return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _stitch_scratch(n_experts, m1, dim):
+    """:func:`_stitch`'s arrays for paths of m1 points: the halves' candidates, the two
+    halves and the outer order of the experts."""
+    h1 = (m1 - 1) // 2 + 1
+    return (np.empty((n_experts, h1, dim), dtype=np.float32), np.empty((h1, dim), dtype=np.float32),
+            np.empty((h1, dim), dtype=np.float32), np.empty(n_experts, dtype=np.int64))
+
+
 @njit(cache=True, nogil=True)
 def _plan_one(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends, low, high, box_lo, box_hi,
-              sph_c, sph_r2, margin, adaptive, out):
-    """One query, ``ends`` (2, dim) its start and goal: :func:`_answer` (few arguments, as
-    each array costs the call's dispatch about 0.12 us)."""
+              sph_c, sph_r2, margin, adaptive, stitch, out):
+    """One query, ``ends`` (2, dim) its start and goal: :func:`_answer`, then where it found
+    no clear path and ``stitch`` is set, :func:`_stitch` (expert STITCHED).  Few
+    arguments, as each array costs the call's dispatch about 0.12 us; the stitch's
+    scratch is allocated only for a query that needs it."""
     cand = np.empty((n_experts, out.shape[0], out.shape[1]), dtype=np.float32)
-    return _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low, high,
-                   box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out,
-                   _scratch(W, GW, n_experts, out.shape[0], out.shape[1]))
+    work = _scratch(W, GW, n_experts, out.shape[0], out.shape[1])
+    e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low, high,
+                    box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work)
+    if not ok and stitch and depth >= 2:
+        if _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low, high,
+                   box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work,
+                   _stitch_scratch(n_experts, out.shape[0], out.shape[1])):
+            return STITCHED, True
+    return e, ok
 
 
 @njit(cache=True, parallel=True)
 def _plan_many(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, low, high, box_lo,
-               box_hi, sph_c, sph_r2, margin, adaptive, out, chosen, verified):
+               box_hi, sph_c, sph_r2, margin, adaptive, stitch, out, chosen, verified):
     n = starts.shape[0]
     m = out.shape[1]
     dim = starts.shape[1]
@@ -687,10 +762,16 @@ def _plan_many(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, low
     for blk in prange(n_blocks):
         cand = np.empty((n_experts, m, dim), dtype=np.float32)
         work = _scratch(W, GW, n_experts, m, dim)
+        swork = _stitch_scratch(n_experts, m, dim)
         for i in range(blk * PLAN_BLOCK, min(n, (blk + 1) * PLAN_BLOCK)):
             e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i],
                             low, high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand,
                             out[i], work)
+            if not ok and stitch and depth >= 2 and _stitch(
+                    W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i], low,
+                    high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out[i], work,
+                    swork):
+                e, ok = STITCHED, True
             chosen[i] = e
             verified[i] = ok
 

@@ -249,12 +249,16 @@ class Model:
         return mats
 
     # -- verified answers: compiled, one query or many ---------------------
-    def plan(self, starts, goals, adaptive: bool = True):
+    def plan(self, starts, goals, adaptive: bool = True, stitch: bool = True):
         """Verified recall of many queries: (paths (n, 2^d + 1, dim), verified (n,), expert (n,)).
 
         Each path is the first of the experts' candidates (in the gate's order) that is
-        exactly collision-free against the real obstacles (``verified`` True); where no
-        candidate is, the shortest candidate, with ``verified`` False (repair it).
+        exactly collision-free against the real obstacles (``verified`` True), or a clear
+        mix of the experts' top levels (expert -1).  Where there is neither and ``stitch``
+        is set (the default), the query is split at an expert's midpoint and each half
+        answered the same way, as a query of its own one level shallower (expert -2,
+        :func:`fastpath._stitch`): networks and the exact check only, no planner.  Where
+        that fails too, the shortest candidate, with ``verified`` False (repair it).
 
         ``adaptive`` (the default) recalls each candidate coarse to fine and runs a
         node's network only where its span's straight chord comes nearer an obstacle
@@ -280,29 +284,29 @@ class Model:
         if n:
             _plan_many(*self._nets, *self._gate, self._use_gate, self.experts,
                        self.m_e, self.depth, s, g, *self.obstacles.args(), self.margin,
-                       bool(adaptive), out, chosen, verified)
+                       bool(adaptive), bool(stitch), out, chosen, verified)
         return out, verified, chosen
 
-    def _one_args(self, adaptive: bool):
+    def _one_args(self, adaptive: bool, stitch: bool):
         """Per thread, :func:`fastpath._plan_one`'s whole argument tuple with its scratch
         arrays, built once: the call then costs the compiled kernel and its dispatch, not
         the Python around it (measured: the wrapper took 10 of a 40 us recall)."""
         cache = getattr(self._tls, "args", None)
         if cache is None:
             cache = self._tls.args = {}
-        args = cache.get(adaptive)
+        args = cache.get((adaptive, stitch))
         if args is None:
             args = (*self._nets, *self._gate, self._use_gate, self.experts, self.m_e, self.depth,
                     np.empty((2, self.dim), dtype=np.float32), *self.obstacles.args(),
-                    self.margin, adaptive,
+                    self.margin, adaptive, stitch,
                     np.empty((2**self.depth + 1, self.dim), dtype=np.float32))
-            cache[adaptive] = args
+            cache[(adaptive, stitch)] = args
         return args
 
-    def plan_one(self, start, goal, adaptive: bool = True):
+    def plan_one(self, start, goal, adaptive: bool = True, stitch: bool = True):
         """One verified query: (path (2^d + 1, dim), verified), in one compiled call
-        (``adaptive``: as in :meth:`plan`)."""
-        args = self._one_args(bool(adaptive))
+        (``adaptive``, ``stitch``: as in :meth:`plan`)."""
+        args = self._one_args(bool(adaptive), bool(stitch))
         ends = args[8]
         ends[0] = start
         ends[1] = goal
@@ -312,19 +316,20 @@ class Model:
     def recall(self, starts, goals, chunk: int = 1024, threads: int | None = None) -> np.ndarray:
         """(n, dim) -> (n, 2^d + 1, dim): the networks' answer, every point recalled, no
         planner involved (with K = 1 the one hierarchy's path; otherwise the choice of
-        :meth:`plan` with ``adaptive=False``)."""
+        :meth:`plan` with ``adaptive=False`` and ``stitch=False``: the hierarchy's own
+        answer)."""
         if self.experts == 1:
             return self.candidates(starts, goals, chunk, threads)[:, 0]
-        return self.plan(starts, goals, adaptive=False)[0]
+        return self.plan(starts, goals, adaptive=False, stitch=False)[0]
 
     def recall_one(self, start, goal) -> np.ndarray:
         """One path, (2^d + 1, dim): :meth:`recall` for one query."""
-        return self.plan_one(start, goal, adaptive=False)[0]
+        return self.plan_one(start, goal, adaptive=False, stitch=False)[0]
 
     # -- checked entry point for users -----------------------------------
-    def recall_checked(self, start, goal, adaptive: bool = True):
+    def recall_checked(self, start, goal, adaptive: bool = True, stitch: bool = True):
         """(path, verified) for one query, after checking the endpoints against bounds and
-        obstacles (:meth:`plan_one`; ``adaptive`` as in :meth:`plan`)."""
+        obstacles (:meth:`plan_one`; ``adaptive``, ``stitch`` as in :meth:`plan`)."""
         s = np.asarray(start, dtype=float)
         g = np.asarray(goal, dtype=float)
         for name, p in (("start", s), ("goal", g)):
@@ -340,7 +345,7 @@ class Model:
                 if not self.env.free(p[None], inflated=False)[0]:
                     raise InputError(f"--{name} {p.tolist()} lies inside an obstacle of "
                                      f"environment '{self.env.name}'")
-        path, ok = self.plan_one(s, g, adaptive)
+        path, ok = self.plan_one(s, g, adaptive, stitch)
         return path.astype(float), ok
 
 

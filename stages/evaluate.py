@@ -80,7 +80,8 @@ def run_evaluate(params: Params, root: Path = Path(".")) -> dict:
     n_q, n_test = len(ids), len(test_ids)
     say(f"evaluate: {n_q} queries ({n_test} test pairs, {n_q - n_test} fresh)")
 
-    # 1. the network's answers: every expert's candidate, the shortest collision-free one
+    # 1. the network's answers: the first clear expert candidate, else a clear mix, else a
+    #    stitched path (Model.plan); the unanswered get the shortest candidate
     recalled, verified, expert = model.plan(starts, goals)
     recalled = recalled.astype(float)
     hit = collides(recalled, env)  # the reference check, independent of the compiled one
@@ -151,6 +152,11 @@ def run_evaluate(params: Params, root: Path = Path(".")) -> dict:
         "depth": model.depth,
         "experts": model.experts,
         "failure_reasons": counts,
+        # how the verified answers came: an expert's candidate, a mix of the experts' top
+        # levels, or two halves answered as queries of their own (Model.plan)
+        "answered_by": {"expert": int((verified & (expert >= 0)).sum()),
+                        "mix": int((verified & (expert == -1)).sum()),
+                        "stitched": int((verified & (expert == -2)).sum())},
         "rrt_solved_rate": float(rrt_ok.mean()),
         "repair_methods": {m: sum(1 for v in method.values() if v == m)
                            for m in sorted(set(method.values()))},

@@ -115,11 +115,13 @@ def underfit_note(clear: dict, target: float, n_pairs: int, max_pairs: int, unit
 def clear_share(model, cfg, env, depth, scale, starts, goals) -> float:
     """The share of these pairs that recall answers with an exactly collision-free path from
     the networks alone (an expert's, or a mix of the experts' top levels: Model.plan's
-    verified answers; its gate decides only the order of the tries)."""
+    verified answers; its gate decides only the order of the tries).  Without stitching:
+    this measures how well the networks fit their pairs, and a stitched answer would hide
+    an underfit that the fit rounds and the growth are there to cure."""
     if not len(starts):
         return float("nan")
     bare = bare_model(model, cfg, env, depth, scale)
-    return float(bare.plan(starts, goals, adaptive=False)[1].mean())
+    return float(bare.plan(starts, goals, adaptive=False, stitch=False)[1].mean())
 
 
 def fit_further(model, curves, info, share, tp, cfg, env, depth, scale, starts, goals, tr,

@@ -104,6 +104,13 @@ def test_run_all_end_to_end(request, fixture, tmp_path):
     assert metrics["rrt_solved_rate"] == 1.0
     assert metrics["n_queries"] == 8 and metrics["depth"] == 2
     assert 0 <= metrics["oracle_collision_free_rate"] <= 1
+    # how the verified answers came, as the per-query table's expert column says
+    table = pl.read_parquet(ws.file(paths.EVAL_TABLE))
+    ok = table.filter(~pl.col("collided"))["expert"].to_list()
+    by = metrics["answered_by"]
+    assert sum(by.values()) == len(ok) == round(metrics["collision_free_rate"] * metrics["n_queries"])
+    assert (by["expert"], by["mix"], by["stitched"]) == (sum(e >= 0 for e in ok), ok.count(-1),
+                                                         ok.count(-2))
     assert not set(TIMING_KEYS) & set(metrics)  # wall-clock figures are no result
     timing = json.loads(ws.file(paths.EVAL_TIMING).read_text())
     assert set(TIMING_KEYS) <= set(timing) and timing["train_seconds"] > 0

@@ -263,7 +263,13 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     assert np.all(free[np.arange(len(s)), chosen][one] == verified[one])
     assert not free[~verified].any() and verified[~one].all() and not free[~one].any()
     for i in np.flatnonzero(~one):
-        assert _points_are_recalls(model, out[i])
+        assert (_points_are_recalls(model, out[i]) if chosen[i] == -1 else
+                _stitch_is_recalls(model, out[i], cand[i]))
+    # without stitching, the same answers where no stitch was made, the rest unverified
+    plain = model.plan(s, g, adaptive=False, stitch=False)
+    kept = chosen != -2
+    assert np.array_equal(plain[0][kept], out[kept]) and np.array_equal(plain[2][kept], chosen[kept])
+    assert not plain[1][~kept].any()
     # the order of the tries, as Model.try_order reports it: the answer is the first clear
     # candidate in that order (with and without a gate)
     _assert_first_clear_in_try_order(model, s, g, free, chosen)
@@ -356,12 +362,25 @@ def _check_adaptive(model, s, g, full, full_ok, full_chosen, saves=True):
     return int((~verified).sum())
 
 
-def _points_are_recalls(model, path, atol=1e-4):
+def _stitch_is_recalls(model, path, cand):
+    """A stitched answer (expert -2): its midpoint is one expert's level-1 point of the
+    query (``cand``: the experts' candidates) and each half is a recall of the half's own
+    query at one level less."""
+    h = len(path) // 2
+    if not any(np.allclose(path[h], c[h], atol=1e-4) for c in cand):
+        return False
+    return all(_points_are_recalls(model, part, depth=model.depth - 1)
+               for part in (path[:h + 1], path[h:]))
+
+
+def _points_are_recalls(model, path, atol=1e-4, depth=None):
     """Every point of ``path`` is some expert's network (or the shared one) applied to the
-    path's own points of its interval: an independent numpy forward pass."""
+    path's own points of its interval: an independent numpy forward pass (``depth``: the
+    levels the path has, the model's by default)."""
     layers = model._fold_norm()
-    m = 2**model.depth
-    for level in range(1, model.depth + 1):
+    depth = model.depth if depth is None else depth
+    m = 2**depth
+    for level in range(1, depth + 1):
         n = 2 ** (level - 1)
         step = m // n
         for i in range(n):
@@ -425,6 +444,47 @@ def test_recall_mixes_experts_where_no_one_expert_is_clear(expert_levels):
     assert verified[0] and chosen[0] == -1 and not collides(out.astype(float), env)[0]
     assert out[0, 2, 1] < 0 < out[0, 6, 1]  # below on the left, above on the right
     assert _points_are_recalls(model, out[0])
+
+
+@pytest.mark.parametrize("inflation", [0.0, 0.01])
+def test_recall_stitches_two_halves_where_no_candidate_is_clear(inflation):
+    """One hand-built expert of depth 2 whose path cuts through a box on its first quarter:
+    its midpoint lies 0.5 above the chord's middle, its quarter points on their chords.
+    Recalled as a query of its own, one level shallower, the first half (start ->
+    midpoint) gets the midpoint network's point 0.5 above its chord, which clears the box:
+    the stitched path is verified (expert -2), and without stitching the query stays
+    unanswered.  With an inflation to keep, the adaptive recall straightens the second
+    half, whose chord is clear."""
+    env = parse_env({"name": "box-low", "dimension": 2,
+                     "bounds": {"low": [-1.0, -1.0], "high": [1.0, 1.0]},
+                     "start_region": {"low": [-0.95, -0.05], "high": [-0.85, 0.05]},
+                     "goal_region": {"low": [0.85, -0.05], "high": [0.95, 0.05]},
+                     "inflation": inflation,
+                     "obstacles": [{"box": {"low": [-0.7, 0.0], "high": [-0.6, 0.2]}}]})
+    hidden = 8
+    layers = [(np.zeros((3, a, b), np.float32), np.zeros((3, b), np.float32))
+              for a, b in [(4, hidden), (hidden, hidden), (hidden, 2)]]
+    layers[-1][1][0] = (0.0, 0.5)  # node 1, the midpoint; nodes 2 and 3 on their chords
+    model = Model(2, 2, np.full(2, -1.0), np.full(2, 1.0), layers, card={},
+                  env_json=json.dumps(env.to_json()))
+    s, g = np.array([[-0.9, 0.0]]), np.array([[0.9, 0.0]])
+    cand = model.candidates(s, g)[0, 0].astype(float)
+    assert np.allclose(cand, [[-0.9, 0], [-0.45, 0.25], [0, 0.5], [0.45, 0.25], [0.9, 0]])
+    assert collides(cand[None], env)[0]
+    plain, plain_ok, plain_e = model.plan(s, g, stitch=False)
+    assert not plain_ok[0] and plain_e[0] == 0 and np.allclose(plain[0], cand)
+    out, ok, chosen = model.plan(s, g)
+    second = 0.25 if inflation else 0.75  # straightened where there is a clearance to keep
+    assert ok[0] and chosen[0] == -2
+    assert np.allclose(out[0], [[-0.9, 0], [-0.45, 0.75], [0, 0.5], [0.45, second], [0.9, 0]])
+    assert not collides(out.astype(float), env)[0]
+    one, one_ok = model.plan_one(s[0], g[0])
+    assert one_ok and np.allclose(one, out[0])
+    assert not model.plan_one(s[0], g[0], stitch=False)[1]
+    # recall and recall_one: the hierarchy's own answer, never stitched
+    assert np.allclose(model.recall(s, g)[0], cand) and np.allclose(model.recall_one(s[0], g[0]), cand)
+    full, full_ok, full_e = model.plan(s, g, adaptive=False)
+    assert full_ok[0] and full_e[0] == -2 and np.allclose(full[0, 3], [0.45, 0.75])
 
 
 class TestAlternativeRoutes:
@@ -598,9 +658,11 @@ def test_train_reports_the_share_of_pairs_its_networks_answer_clear(workspace):
         for name, ids in (("train", tr), ("val", va)):
             s = np.array([ends[i][0] for i in ids])
             g = np.array([ends[i][1] for i in ids])
-            paths_, verified, _ = model.plan(s, g)  # the saved model, with its gate
+            # the saved model, with its gate; the share is the networks' fit, so no stitching
+            paths_, verified, _ = model.plan(s, g, stitch=False)
             assert np.array_equal(verified, ~collides(paths_.astype(float), env))
             assert share[name] == pytest.approx(verified.mean())
+            assert model.plan(s, g)[1].mean() >= verified.mean()  # stitching only adds answers
             cand = model.candidates(s, g).astype(float)  # (n, K, 2^d + 1, dim): each expert's
             hit = collides(cand.reshape(-1, *cand.shape[2:]), env).reshape(cand.shape[:2])
             assert share[name] >= (~hit).any(axis=1).mean()  # ... and mixes of them
