@@ -680,7 +680,15 @@ def _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     shorter query, whose route is less often ambiguous than the whole one's.  True (out
     holds the stitched path, checked exactly, half by half) or False (out unchanged).
 
-    ``swork``: :func:`_stitch_scratch`."""
+    ``swork``: :func:`_stitch_scratch`.  Depth 2 or more (a half of depth 1 at least).
+
+    Each half gets the whole of :func:`_answer`, mix and full pass included: measured on
+    12 kept models with unanswered queries, halves with the candidates' first pass only
+    answered 0.2-1.8 points fewer queries (clutter3d 98.2% against 99.0%, a 3D slab
+    88.8% against 90.6%), for a query that still fails costing 0.9-1.6 times its
+    unstitched time instead of 1.1-4 times (0.2-2.4 ms; its RRT repair costs more)."""
+    if depth < 2:
+        return False
     h0, h1, x, pts64, open_, keys, order = work
     cand2, first, second, tried = swork
     m = out.shape[0] - 1

@@ -44,8 +44,9 @@ class Model:
 
     ``layers``: [(W (K*M, in, out), b (K*M, out))]; network ``j * M + k - 1`` is node
     k (heap order) of expert j.  Every answer is *verified*: each expert recalls a
-    candidate path, and the shortest candidate that is exactly collision-free against
-    the environment's real obstacles is returned (:meth:`plan`).  Without an
+    candidate path, and the first candidate (in the gate's order) that is exactly
+    collision-free against the environment's real obstacles is returned, else a clear mix
+    or a stitched answer (:meth:`plan`).  Without an
     environment (a bare model) the check covers the bounds only.
     """
 

@@ -262,7 +262,7 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     # an unverified one means no candidate is clear
     assert np.all(free[np.arange(len(s)), chosen][one] == verified[one])
     assert not free[~verified].any() and verified[~one].all() and not free[~one].any()
-    for i in np.flatnonzero(~one):
+    for i in np.flatnonzero(~one):  # (this model may stitch no query: the tests above do)
         assert (_points_are_recalls(model, out[i]) if chosen[i] == -1 else
                 _stitch_is_recalls(model, out[i], cand[i]))
     # without stitching, the same answers where no stitch was made, the rest unverified
@@ -485,6 +485,47 @@ def test_recall_stitches_two_halves_where_no_candidate_is_clear(inflation):
     assert np.allclose(model.recall(s, g)[0], cand) and np.allclose(model.recall_one(s[0], g[0]), cand)
     full, full_ok, full_e = model.plan(s, g, adaptive=False)
     assert full_ok[0] and full_e[0] == -2 and np.allclose(full[0, 3], [0.45, 0.75])
+
+
+@pytest.mark.parametrize("first, box_on_m1", [(0, False), (1, False), (1, True)])
+def test_stitch_tries_the_experts_midpoints_in_order_and_passes_over_blocked_ones(first, box_on_m1):
+    """Two hand-built experts (one expert level): expert 0's midpoint 0.5 above the chord,
+    expert 1's 0.5 below, the quarter points shared and on their chords.  A box on each
+    candidate's path (expert 0's first quarter point, expert 1's third) leaves neither
+    clear, and with one expert level there is no mix.  Both midpoints stitch, so the
+    stitched path passes through the midpoint of the expert the gate ranks first; where
+    that midpoint lies in a box, through the other's."""
+    boxes = [{"box": {"low": [-0.5, 0.15], "high": [-0.4, 0.35]}},   # on expert 0's (-0.45, 0.25)
+             {"box": {"low": [0.4, -0.35], "high": [0.5, -0.15]}}]   # on expert 1's (0.45, -0.25)
+    if box_on_m1:
+        boxes.append({"box": {"low": [-0.1, -0.6], "high": [0.1, -0.4]}})  # round (0, -0.5)
+    env = parse_env({"name": "two-boxes", "dimension": 2,
+                     "bounds": {"low": [-1.0, -1.0], "high": [1.0, 1.0]},
+                     "start_region": {"low": [-0.95, -0.05], "high": [-0.85, 0.05]},
+                     "goal_region": {"low": [0.85, -0.05], "high": [0.95, 0.05]},
+                     "inflation": 0.0, "obstacles": boxes})
+    hidden = 8
+    layers = [(np.zeros((4, a, b), np.float32), np.zeros((4, b), np.float32))
+              for a, b in [(4, hidden), (hidden, hidden), (hidden, 2)]]
+    layers[-1][1][0] = (0.0, 0.5)  # expert 0's midpoint network
+    layers[-1][1][1] = (0.0, -0.5)  # expert 1's; networks 2 and 3: the shared quarter points
+    pref = np.zeros((1, 2), np.float32)
+    pref[0, first] = 1.0  # a constant gate: expert ``first`` tried first, on every query
+    gate = [(np.zeros((1, 4, hidden), np.float32), np.zeros((1, hidden), np.float32)),
+            (np.zeros((1, hidden, 2), np.float32), pref)]
+    model = Model(2, 2, np.full(2, -1.0), np.full(2, 1.0), layers, card={},
+                  env_json=json.dumps(env.to_json()), experts=2, expert_nodes=1, gate=gate)
+    s, g = np.array([[-0.9, 0.0]]), np.array([[0.9, 0.0]])
+    assert model.try_order(s, g)[0, 0] == first
+    assert collides(model.candidates(s, g)[0].astype(float), env).all()
+    assert not model.plan(s, g, stitch=False)[1][0]
+    via = 0 if box_on_m1 else first
+    for adaptive in (True, False):
+        out, ok, chosen = model.plan(s, g, adaptive=adaptive)
+        assert ok[0] and chosen[0] == -2 and not collides(out.astype(float), env)[0]
+        assert np.allclose(out[0, 2], [0.0, 0.5 if via == 0 else -0.5])
+        one, one_ok = model.plan_one(s[0], g[0], adaptive=adaptive)
+        assert one_ok and np.array_equal(one, out[0])
 
 
 class TestAlternativeRoutes:
