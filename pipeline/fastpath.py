@@ -39,7 +39,8 @@ from numba.extending import intrinsic
 
 MAX_MIXES = 64  # choices of experts above the last expert level that _mixed tries (K at 2 levels)
 PLAN_BLOCK = 64  # queries per block of _plan_many: each block allocates its scratch once
-STITCHED = -2  # the expert of an answer stitched from two halves (_stitch); -1: a mix
+MIXED = -1  # the expert of an answer that mixes the experts' top levels (_mixed)
+STITCHED = -2  # the expert of an answer stitched from two halves (_stitch)
 LANES = 8  # floats per vector of _layer (256 bits: AVX2, or two NEON registers)
 RUN = 4  # vectors of outputs that _layer accumulates at once (32 outputs)
 
@@ -641,7 +642,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
         if n_experts > 1 and _mixed(W, b, order, n_experts, m_e, depth, levels, out, pts64, x,
                                     h0, h1, low, high, box_lo, box_hi, sph_c, sph_r2, MAX_MIXES,
                                     margin, True, open_):
-            return -1, True
+            return MIXED, True
         top = 0  # straightened spans overwrote recalled points: the full pass redoes them
     best = order[0]
     best_len = np.inf
@@ -662,7 +663,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
                                                  out, pts64, x, h0, h1, low, high, box_lo,
                                                  box_hi, sph_c, sph_r2, MAX_MIXES, margin,
                                                  False, open_):
-        return -1, True
+        return MIXED, True
     _copy_path(cand, best, out)
     return best, False
 
@@ -752,7 +753,7 @@ def _plan_one(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends, low, high, bo
     work = _scratch(W, GW, n_experts, out.shape[0], out.shape[1])
     e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low, high,
                     box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work)
-    if not ok and stitch and depth >= 2:
+    if not ok and stitch:
         if _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low, high,
                    box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work,
                    _stitch_scratch(n_experts, out.shape[0], out.shape[1])):
@@ -775,7 +776,7 @@ def _plan_many(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, low
             e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i],
                             low, high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand,
                             out[i], work)
-            if not ok and stitch and depth >= 2 and _stitch(
+            if not ok and stitch and _stitch(
                     W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i], low,
                     high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out[i], work,
                     swork):

@@ -14,6 +14,7 @@ from pipeline.env import load_env
 from pipeline.errors import ArtifactError
 from pipeline.dataset import hierarchical_points, node_fractions
 from pipeline.evaluation import collides, failure_reasons, path_ok, time_recall
+from pipeline.fastpath import MIXED, STITCHED
 from pipeline.geometry import path_length
 from pipeline.mcap_export import write_evaluation_mcap
 from pipeline.parallel import run_chunks
@@ -155,8 +156,8 @@ def run_evaluate(params: Params, root: Path = Path(".")) -> dict:
         # how the verified answers came: an expert's candidate, a mix of the experts' top
         # levels, or two halves answered as queries of their own (Model.plan)
         "answered_by": {"expert": int((verified & (expert >= 0)).sum()),
-                        "mix": int((verified & (expert == -1)).sum()),
-                        "stitched": int((verified & (expert == -2)).sum())},
+                        "mix": int((verified & (expert == MIXED)).sum()),
+                        "stitched": int((verified & (expert == STITCHED)).sum())},
         "rrt_solved_rate": float(rrt_ok.mean()),
         "repair_methods": {m: sum(1 for v in method.values() if v == m)
                            for m in sorted(set(method.values()))},

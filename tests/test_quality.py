@@ -15,7 +15,7 @@ from conftest import TINY_2D
 from pipeline import feasibility, layouts, paths
 from pipeline.env import load_env, parse_env
 from pipeline.evaluation import collides
-from pipeline.fastpath import Obstacles, knn
+from pipeline.fastpath import MIXED, STITCHED, Obstacles, knn
 from pipeline.geometry import path_length
 from pipeline.nets import TrainConfig, network_layout, train_batched
 from pipeline.recall import Model
@@ -263,7 +263,7 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     assert np.all(free[np.arange(len(s)), chosen][one] == verified[one])
     assert not free[~verified].any() and verified[~one].all() and not free[~one].any()
     for i in np.flatnonzero(~one):  # (this model may stitch no query: the tests above do)
-        assert (_points_are_recalls(model, out[i]) if chosen[i] == -1 else
+        assert (_points_are_recalls(model, out[i]) if chosen[i] == MIXED else
                 _stitch_is_recalls(model, out[i], cand[i]))
     # without stitching, the same answers where no stitch was made, the rest unverified
     plain = model.plan(s, g, adaptive=False, stitch=False)
@@ -441,7 +441,7 @@ def test_recall_mixes_experts_where_no_one_expert_is_clear(expert_levels):
     if expert_levels == 1:
         assert not verified[0] and chosen[0] >= 0
         return
-    assert verified[0] and chosen[0] == -1 and not collides(out.astype(float), env)[0]
+    assert verified[0] and chosen[0] == MIXED and not collides(out.astype(float), env)[0]
     assert out[0, 2, 1] < 0 < out[0, 6, 1]  # below on the left, above on the right
     assert _points_are_recalls(model, out[0])
 
@@ -475,7 +475,7 @@ def test_recall_stitches_two_halves_where_no_candidate_is_clear(inflation):
     assert not plain_ok[0] and plain_e[0] == 0 and np.allclose(plain[0], cand)
     out, ok, chosen = model.plan(s, g)
     second = 0.25 if inflation else 0.75  # straightened where there is a clearance to keep
-    assert ok[0] and chosen[0] == -2
+    assert ok[0] and chosen[0] == STITCHED
     assert np.allclose(out[0], [[-0.9, 0], [-0.45, 0.75], [0, 0.5], [0.45, second], [0.9, 0]])
     assert not collides(out.astype(float), env)[0]
     one, one_ok = model.plan_one(s[0], g[0])
@@ -484,7 +484,7 @@ def test_recall_stitches_two_halves_where_no_candidate_is_clear(inflation):
     # recall and recall_one: the hierarchy's own answer, never stitched
     assert np.allclose(model.recall(s, g)[0], cand) and np.allclose(model.recall_one(s[0], g[0]), cand)
     full, full_ok, full_e = model.plan(s, g, adaptive=False)
-    assert full_ok[0] and full_e[0] == -2 and np.allclose(full[0, 3], [0.45, 0.75])
+    assert full_ok[0] and full_e[0] == STITCHED and np.allclose(full[0, 3], [0.45, 0.75])
 
 
 @pytest.mark.parametrize("first, box_on_m1", [(0, False), (1, False), (1, True)])
@@ -522,7 +522,7 @@ def test_stitch_tries_the_experts_midpoints_in_order_and_passes_over_blocked_one
     via = 0 if box_on_m1 else first
     for adaptive in (True, False):
         out, ok, chosen = model.plan(s, g, adaptive=adaptive)
-        assert ok[0] and chosen[0] == -2 and not collides(out.astype(float), env)[0]
+        assert ok[0] and chosen[0] == STITCHED and not collides(out.astype(float), env)[0]
         assert np.allclose(out[0, 2], [0.0, 0.5 if via == 0 else -0.5])
         one, one_ok = model.plan_one(s[0], g[0], adaptive=adaptive)
         assert one_ok and np.array_equal(one, out[0])
