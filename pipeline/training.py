@@ -215,6 +215,8 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
             # collision-free path from the networks alone: below the oracle's, they underfit
             "clear_share": info.get("clear_share"),
             "fit_rounds": info.get("fit_rounds"),  # more schedules where they underfit
+            # pairs with another valid route (0: the experts trained winner-takes-all)
+            "route_pairs": info.get("route_pairs"),
             "train_loss_at_best": [curves["train"][e][j] if e >= 0 else None for j, e in enumerate(best)],
             "val_loss_at_best": ([curves["val"][e][j] if e >= 0 else info["warm_start_val"][j]
                                   for j, e in enumerate(best)] if curves["val"] else None),

@@ -197,6 +197,8 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     warm_cfg = dataclasses.replace(cfg, patience=tp.warm_patience, patience_on_mean=True,
                                    lr=tp.warm_lr, max_epochs=tp.warm_epochs)
     routes = val_routes = None
+    # pairs with another valid route: with any, the experts learn every pair on its nearest
+    route_pairs = int(data.alt_valid.any(axis=0).sum()) if data.alt_valid.shape[0] else 0
     init = route_clusters(xn[:, tr], yo[:, tr], tp.experts, derive_seed(params.seed, "experts"))
     if tp.experts > 1 and data.alt_x.shape[0]:  # the pairs' other valid routes, for the experts
         xr, yr, vr = route_tables(data, env, scale)
@@ -207,13 +209,15 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg, init,
                                             routes=routes, val_routes=val_routes, threads=threads)
     else:  # a short schedule from the previous weights: warm_lr decaying over warm_epochs
-        flat, warm_md5, _ = warm
+        flat, warm_md5 = warm[:2]
         model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], warm_cfg,
                                             init_flat=flat, routes=routes, val_routes=val_routes,
                                             threads=threads)
         info["warm_start"] = {"derived_from": {"path": paths.MODEL_DIR, "md5": warm_md5},
                               "epochs": tp.warm_epochs, "patience": tp.warm_patience,
-                              "lr": tp.warm_lr}
+                              "lr": tp.warm_lr,
+                              # pairs with another valid route, the previous model's and now
+                              "route_pairs": {"previous": warm[3], "now": route_pairs}}
     starts, goals = data.x[0, :, :env.dimension], data.x[0, :, env.dimension:]
     train_share = clear_share(model, cfg, env, depth, scale, starts[tr], goals[tr])
     model, curves, info, train_share = fit_further(
@@ -233,6 +237,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                 info["warm_start"]["gate"] = "warm" if gate_flat is not None else "cold"
             info["gate_accuracy"] = gate[1]
         info["clear_share"] = {"train": train_share} if len(tr) else {}
+        info["route_pairs"] = route_pairs
         if len(va):  # the training pairs' share is fit_further's, of this very model
             info["clear_share"]["val"] = clear_share(model, cfg, env, depth, scale, starts[va],
                                                      goals[va])
@@ -257,6 +262,9 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     if warm is not None:
         say(f"train: warm start from the previous model ({warm[1][:8]}): {tp.warm_epochs} epochs "
             f"from lr {tp.warm_lr:g}, or fewer after {tp.warm_patience} without validation gain")
+        switched = route_switch_note(warm[3], route_pairs, n_pairs)
+        if switched:
+            say(switched)
     say(f"train: {data.k} networks{experts} on {len(train_ids)} pairs ({len(val_ids)} validation, "
         f"{len(test_ids)} held out), {info['epochs_run']} epochs in {info['train_seconds']:.2f} s; "
         f"best validation epochs {info['best_epochs']}")
@@ -293,7 +301,39 @@ def previous_weights(root: Path, cfg: TrainConfig, m: int, n_in: int, n_out: int
         return None
     gate = (_flat_weights(weights, "gate", [n_in] + [GATE_UNITS] * GATE_LAYERS + [cfg.experts], 1)
             if cfg.experts > 1 else None)
-    return flat, prev[1], gate
+    return flat, prev[1], gate, _previous_route_pairs(prev[0], manifest)
+
+
+def _previous_route_pairs(manifest_path: Path, manifest: list):
+    """The previous model card's count of pairs with another valid route, or None (a card
+    from before the count was kept, or one not readable)."""
+    try:
+        entry = next(e for e in manifest if e["relpath"] == "card.json")
+        card = json.loads((manifest_path.parent.parent / entry["md5"][:2] / entry["md5"][2:])
+                          .read_bytes())
+        value = card["training"].get("route_pairs")
+    except (OSError, ValueError, KeyError, StopIteration, AttributeError):
+        return None
+    return value if isinstance(value, int) else None
+
+
+def route_switch_note(previous: int | None, now: int, n_pairs: int) -> str | None:
+    """The train stage's note where a warm start's dataset switched how the experts train:
+    without other valid routes they are trained winner-takes-all (each expert on the pairs
+    it wins), with them every expert learns every pair on its nearest valid route.  Then
+    the previous experts start far from where this training ends, and a warm start falls
+    short of a cold start's validation loss (bench/obstacle_edit.py's "moved" edit: 0 ->
+    4,914 of 10,000 pairs, 30 warm epochs ending 4% above the cold start, which they
+    matched at its epoch 68).  None where nothing switched or the previous count is
+    unknown."""
+    if previous is None or (previous == 0) == (now == 0):
+        return None
+    how = ("every expert now learns every pair, on its nearest valid route" if now
+           else "the experts are now trained winner-takes-all, each on the pairs it wins")
+    return (f"train: note: {now} of {n_pairs} pairs have another valid route, against "
+            f"{previous} in the previous model's dataset, so {how}; the warm start begins far "
+            f"from where that training ends and may end above a cold start's validation loss "
+            f"(`pipeline run train --force` trains from scratch)")
 
 
 def _flat_weights(weights: dict, prefix: str, sizes: list, k: int):

@@ -264,6 +264,13 @@ def test_warm_start_trains_from_the_previous_model(tmp_path):
     assert len(start) == len(warm_val) == len(cold_val)
     assert all(v <= s0 * (1 + 1e-6) for v, s0 in zip(warm_val, start))
     assert warm["warm_start"]["gate"] == "warm"  # the gate starts from the previous gate too
+    # the count of pairs with another valid route: the midpoints stage's, in the card, and the
+    # previous model's read back from the run-cache (the same dataset: no note)
+    routes = _meta(ws.file("data/midpoints.parquet"))["extra"]["alternatives"]["pairs_with_alternatives"]
+    card_routes = json.loads(ws.file("models/lmln/card.json").read_text())["training"]["route_pairs"]
+    assert card_routes == routes
+    assert warm["warm_start"]["route_pairs"] == {"previous": routes, "now": routes}
+    assert "another valid route" not in out.stdout + out.stderr
     # with gains to be had, the schedule's length bounds the epochs: warm_epochs, not max_epochs
     params["train"].update(warm_epochs=4, warm_patience=50, warm_lr=1e-3)
     ws.file("params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
@@ -338,3 +345,18 @@ def test_killed_incremental_plan_resumes_to_the_bytes_of_an_uninterrupted_run(tm
     assert "plan: reused" in out.stderr
     assert ws.file("data/paths_raw.parquet").read_bytes() == want
     assert not _replan_chunks(ws)
+
+
+def test_route_switch_note_says_when_the_experts_train_another_way():
+    """A warm start whose dataset gained (or lost) every pair's other valid routes: the
+    experts switch between winner-takes-all and learning every pair on its nearest route,
+    and the stage says so (the "moved" edit of bench/obstacle_edit.py: 0 -> 4,914 pairs)."""
+    from stages.train import route_switch_note
+
+    gained = route_switch_note(0, 4914, 10000)
+    assert gained is not None and "4914 of 10000 pairs" in gained and "against 0" in gained
+    assert "every expert now learns every pair" in gained and "--force" in gained
+    lost = route_switch_note(4914, 0, 10000)
+    assert lost is not None and "winner-takes-all" in lost
+    for prev, now in ((0, 0), (5, 4914), (None, 4914), (None, 0)):  # nothing switched, or unknown
+        assert route_switch_note(prev, now, 10000) is None
