@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchlib import eval_queries  # noqa: E402
-from pipeline.fastpath import _segments_hit  # noqa: E402
+from pipeline.fastpath import STITCHED, _segments_hit  # noqa: E402
 from pipeline.recall import load_model  # noqa: E402
 
 
@@ -89,7 +89,7 @@ def main(argv):
         s, g = eval_queries(root / name, model.dim)
         full, full_ok, full_e = model.plan(s, g, adaptive=False)
         ad, ad_ok, ad_e = model.plan(s, g)
-        same = full_ok & ad_ok & (full_e == ad_e) & (ad_e != -2)  # two stitches: maybe apart
+        same = full_ok & ad_ok & (full_e == ad_e) & (ad_e != STITCHED)  # two stitches: maybe apart
         ratio = float(np.median(length(ad[same]) / length(full[same]))) if same.any() else float("nan")
         runs = [networks_run(model, ad[i]) for i in np.flatnonzero(ad_ok & (ad_e >= 0))]
         print(f"| {name} | {model.depth} | {len(s)} | {full_ok.mean() * 100:.1f}% | "

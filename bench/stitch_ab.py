@@ -26,6 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchlib import eval_queries, tiled  # noqa: E402
+from pipeline.fastpath import STITCHED  # noqa: E402
 from pipeline.recall import load_model  # noqa: E402
 
 
@@ -80,7 +81,7 @@ def main(argv) -> int:
         bad = np.flatnonzero(~ok0)
         rates = batch_rates(model, s, g)
         print(f"| {ws.name} | {len(s)} | {ok0.mean() * 100:.1f}% | {ok1.mean() * 100:.1f}% | "
-              f"{int((e1 == -2).sum())} | {'yes' if same and clear else 'NO'} | "
+              f"{int((e1 == STITCHED).sum())} | {'yes' if same and clear else 'NO'} | "
               f"{_us(per_query_us(model, s, g, bad, False))} / {_us(per_query_us(model, s, g, bad, True))} | "
               f"{rates[False]:,.0f} / {rates[True]:,.0f} |", flush=True)
         if not (same and clear):

@@ -255,11 +255,12 @@ class Model:
 
         Each path is the first of the experts' candidates (in the gate's order) that is
         exactly collision-free against the real obstacles (``verified`` True), or a clear
-        mix of the experts' top levels (expert -1).  Where there is neither and ``stitch``
-        is set (the default), the query is split at an expert's midpoint and each half
-        answered the same way, as a query of its own one level shallower (expert -2,
-        :func:`fastpath._stitch`): networks and the exact check only, no planner.  Where
-        that fails too, the shortest candidate, with ``verified`` False (repair it).
+        mix of the experts' top levels (expert ``fastpath.MIXED``).  Where there is
+        neither and ``stitch`` is set (the default), the query is split at an expert's
+        midpoint and each half answered the same way, as a query of its own one level
+        shallower (expert ``fastpath.STITCHED``, :func:`fastpath._stitch`): networks and
+        the exact check only, no planner.  Where that fails too, the shortest candidate,
+        with ``verified`` False (repair it).
 
         ``adaptive`` (the default) recalls each candidate coarse to fine and runs a
         node's network only where its span's straight chord comes nearer an obstacle

@@ -198,7 +198,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                                    lr=tp.warm_lr, max_epochs=tp.warm_epochs)
     routes = val_routes = None
     # pairs with another valid route: with any, the experts learn every pair on its nearest
-    route_pairs = int(data.alt_valid.any(axis=0).sum()) if data.alt_valid.shape[0] else 0
+    route_pairs = int(data.alt_valid.any(axis=0).sum())  # (0, n) without any: 0
     init = route_clusters(xn[:, tr], yo[:, tr], tp.experts, derive_seed(params.seed, "experts"))
     if tp.experts > 1 and data.alt_x.shape[0]:  # the pairs' other valid routes, for the experts
         xr, yr, vr = route_tables(data, env, scale)
@@ -287,9 +287,7 @@ def previous_weights(root: Path, cfg: TrainConfig, m: int, n_in: int, n_out: int
         return None
     try:
         manifest = json.loads(prev[0].read_text())
-        entry = next(e for e in manifest if e["relpath"] == Path(paths.MODEL_WEIGHTS).name)
-        blob = (prev[0].parent.parent / entry["md5"][:2] / entry["md5"][2:]).read_bytes()
-        weights = st_load(blob)
+        weights = st_load(_cached_file(prev[0], manifest, Path(paths.MODEL_WEIGHTS).name))
     except (OSError, ValueError, KeyError, StopIteration):
         say("train: reuse: the previous model is not readable from the cache; training from scratch")
         return None
@@ -304,13 +302,18 @@ def previous_weights(root: Path, cfg: TrainConfig, m: int, n_in: int, n_out: int
     return flat, prev[1], gate, _previous_route_pairs(prev[0], manifest)
 
 
+def _cached_file(manifest_path: Path, manifest: list, name: str) -> bytes:
+    """The bytes of file ``name`` of a cached directory version (its manifest, as
+    :func:`reuse.previous_version` returns it, and the manifest's entries)."""
+    entry = next(e for e in manifest if e["relpath"] == name)
+    return (manifest_path.parent.parent / entry["md5"][:2] / entry["md5"][2:]).read_bytes()
+
+
 def _previous_route_pairs(manifest_path: Path, manifest: list):
     """The previous model card's count of pairs with another valid route, or None (a card
     from before the count was kept, or one not readable)."""
     try:
-        entry = next(e for e in manifest if e["relpath"] == "card.json")
-        card = json.loads((manifest_path.parent.parent / entry["md5"][:2] / entry["md5"][2:])
-                          .read_bytes())
+        card = json.loads(_cached_file(manifest_path, manifest, "card.json"))
         value = card["training"].get("route_pairs")
     except (OSError, ValueError, KeyError, StopIteration, AttributeError):
         return None

@@ -16,6 +16,7 @@ from conftest import TINY_2D
 from pipeline import paths
 from pipeline.env import parse_env
 from pipeline.evaluation import METRIC_KEYS, TIMING_KEYS, collides, path_ok
+from pipeline.fastpath import MIXED, STITCHED
 from pipeline.parallel import run_in_subprocess
 from pipeline.mcap_export import write_evaluation_mcap
 from pipeline.repair import repair_chunk
@@ -109,8 +110,8 @@ def test_run_all_end_to_end(request, fixture, tmp_path):
     ok = table.filter(~pl.col("collided"))["expert"].to_list()
     by = metrics["answered_by"]
     assert sum(by.values()) == len(ok) == round(metrics["collision_free_rate"] * metrics["n_queries"])
-    assert (by["expert"], by["mix"], by["stitched"]) == (sum(e >= 0 for e in ok), ok.count(-1),
-                                                         ok.count(-2))
+    assert (by["expert"], by["mix"], by["stitched"]) == (sum(e >= 0 for e in ok), ok.count(MIXED),
+                                                         ok.count(STITCHED))
     assert not set(TIMING_KEYS) & set(metrics)  # wall-clock figures are no result
     timing = json.loads(ws.file(paths.EVAL_TIMING).read_text())
     assert set(TIMING_KEYS) <= set(timing) and timing["train_seconds"] > 0
