@@ -43,19 +43,29 @@ def learning_curves_png(curves: dict, k: int) -> bytes:
     fig = Figure(figsize=(7, 4.2))
     ax = fig.subplots()
     epochs = np.asarray(curves["epoch"])
-    train = np.asarray(curves["train"])
-    val = np.asarray(curves["val"]) if curves["val"] else None
+    train = np.asarray(curves["train"], dtype=np.float64).reshape(len(epochs), k)
+    val = np.asarray(curves["val"], dtype=np.float64).reshape(len(epochs), k) if curves["val"] else None
+    # constant networks (their node's target is 0 on every pair: never trained, the same
+    # loss every epoch, often 0, which a log scale cannot show) are left out and counted
+    nets = (np.flatnonzero((train != train[:1]).any(axis=0)) if len(epochs) > 1
+            else np.arange(k))
+    gone = k - len(nets)
+    note = (f"{gone} constant network{'s' if gone > 1 else ''} (never trained) left out"
+            if gone else None)
     if k > 7:  # too many networks for a line each: the median and the range over them
         for data, ls, name in ((train, "-", "train"), (val, "--", "validation")):
             if data is None:
                 continue
+            data = data[:, nets]
             ax.plot(epochs, np.median(data, axis=1), color="tab:blue", ls=ls, lw=1.4,
-                    label=f"{name}, median of {k} networks")
+                    label=f"{name}, median of {len(nets)} networks")
             ax.fill_between(epochs, data.min(axis=1), data.max(axis=1), color="tab:blue",
                             alpha=0.12 if ls == "-" else 0.06)
-        k = 0
+        nets, wide = [], False
+    else:
+        wide = len(nets) > 3
     colors = matplotlib.colormaps["viridis"](np.linspace(0, 0.9, max(k, 1)))
-    for net in range(k):
+    for net in nets:
         ax.plot(epochs, train[:, net], color=colors[net], lw=1.2, label=f"N{net + 1} train")
         if val is not None:
             ax.plot(epochs, val[:, net], color=colors[net], lw=1.0, ls="--", label=f"N{net + 1} val")
@@ -64,7 +74,7 @@ def learning_curves_png(curves: dict, k: int) -> bytes:
     ax.set_ylabel("MSE (normalised coordinates)")
     ax.set_title("Learning curves: training (solid) and validation (dashed)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(ncol=2 if k > 3 else 1, fontsize=7)
+    ax.legend(ncol=2 if wide else 1, fontsize=7, title=note, title_fontsize=7)
     return _png(fig)
 
 

@@ -137,8 +137,29 @@ def offset_targets(xn: np.ndarray, yn: np.ndarray, rows: np.ndarray):
     dim = yn.shape[2]
     off = yn - (xn[..., :dim] + xn[..., dim:]) / 2
     scale = np.sqrt((off[:, rows] ** 2).mean(axis=(1, 2))) if len(rows) else np.ones(len(yn))
-    scale = np.maximum(scale, 1e-6)
+    scale = np.maximum(scale, SCALE_FLOOR)
     return off / scale[:, None, None], scale
+
+
+SCALE_FLOOR = 1e-6  # an offset's RMS at or below this (normalised) is no offset at all
+
+
+def constant_nodes(scale: np.ndarray) -> tuple:
+    """The nodes (0-based) whose target offset is 0 on the training rows: :func:`offset_targets`'
+    scale at its floor (an RMS of at most 1e-6 of the bounds' half-width), for
+    :func:`pipeline.nets.constant_networks`."""
+    return tuple(np.flatnonzero(np.asarray(scale) <= SCALE_FLOOR).tolist())
+
+
+def val_at_best(curves: dict, info: dict, net: int, best_epoch: int):
+    """Network ``net``'s validation loss at its best epoch; epoch 0 is the weights before any
+    training: a warm start's (``warm_start_val``), or a constant network's, whose loss is
+    the same at every epoch."""
+    if best_epoch > 0:
+        return curves["val"][best_epoch - 1][net]
+    if "warm_start_val" in info:
+        return info["warm_start_val"][net]
+    return curves["val"][0][net]
 
 
 def normalise(points: np.ndarray, env: Environment) -> np.ndarray:
@@ -217,9 +238,13 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
             "fit_rounds": info.get("fit_rounds"),  # more schedules where they underfit
             # pairs with another valid route (0: the experts trained winner-takes-all)
             "route_pairs": info.get("route_pairs"),
+            # networks not trained: their node's target offset is 0 on every training pair,
+            # so they are all zero and recall puts the point at the middle of its inputs
+            "constant_networks": info.get("constant_networks", []),
             "train_loss_at_best": [curves["train"][e][j] if e >= 0 else None for j, e in enumerate(best)],
-            "val_loss_at_best": ([curves["val"][e][j] if e >= 0 else info["warm_start_val"][j]
-                                  for j, e in enumerate(best)] if curves["val"] else None),
+            "val_loss_at_best": ([val_at_best(curves, info, j, e)
+                                  for j, e in enumerate(info["best_epochs"])]
+                                 if curves["val"] else None),
         },
         "weights_sha256": hashlib.sha256(blob).hexdigest(),
     }

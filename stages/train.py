@@ -19,9 +19,9 @@ from pipeline.params import Params
 from pipeline.progress import say
 from pipeline.seeds import derive_seed
 from pipeline.stage_main import stage_main
-from pipeline.training import (GATE_LAYERS, GATE_UNITS, CurvesPlot, MidpointData, first_routes,
-                               normalise, normalise_inputs, offset_targets, route_clusters,
-                               route_tables, save_model, split_pairs)
+from pipeline.training import (GATE_LAYERS, GATE_UNITS, CurvesPlot, MidpointData, constant_nodes,
+                               first_routes, normalise, normalise_inputs, offset_targets,
+                               route_clusters, route_tables, save_model, split_pairs, val_at_best)
 
 
 def bare_model(model, cfg, env, depth, scale):
@@ -189,7 +189,8 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                       batch_size=tp.batch_size, lr=tp.lr, max_epochs=tp.max_epochs,
                       patience=tp.patience, lr_decay=tp.lr_decay,
                       seed=derive_seed(params.seed, "train"), experts=tp.experts,
-                      expert_nodes=2**min(tp.expert_levels, depth) - 1)
+                      expert_nodes=2**min(tp.expert_levels, depth) - 1,
+                      constant=constant_nodes(scale))
     threads = params.resources.workers  # the experts and the shared networks side by side
     warm = None
     if tp.reuse == "warm" and not reuse.forced():
@@ -255,8 +256,8 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         "steps": info["steps"], "networks": data.k, "train_pairs": len(train_ids),
         "warm_start": info.get("warm_start"), "fit_rounds": info.get("fit_rounds"),
         "note": "wall-clock time varies run to run; it is kept out of the model card"})
-    final_val = ([curves["val"][e - 1][j] if e > 0 else info["warm_start_val"][j]
-                  for j, e in enumerate(info["best_epochs"])] if curves["val"] else None)
+    final_val = ([val_at_best(curves, info, j, e) for j, e in enumerate(info["best_epochs"])]
+                 if curves["val"] else None)
     experts = (f" x {tp.experts} experts (pairs won: {info['expert_pairs']})" if tp.experts > 1
                else "")
     if warm is not None:

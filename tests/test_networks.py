@@ -377,6 +377,64 @@ def test_training_groups_change_the_time_not_the_numbers(monkeypatch, threads):
         assert torch.equal(p[:9], a) and torch.equal(p[9:], b)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_constant_networks_stay_zero_and_leave_every_other_network_the_same_bytes(monkeypatch,
+                                                                               threads):
+    """A shared node whose target is 0 on every training pair (the paths run straight through
+    it) gets an all-zero network, never trained: it outputs exactly 0, best epoch 0, the same
+    losses every epoch; every other network keeps the bytes of the training that trains it
+    too (each network's arithmetic is its own), whatever the grouping.  An expert's node is
+    never made constant, and a warm start revives a network that was constant and is no
+    longer from its own initial weights."""
+    import dataclasses
+
+    from pipeline import nets
+    from pipeline.training import constant_nodes, val_at_best
+
+    monkeypatch.setattr(nets, "SPLIT_MIN_NETWORKS", 0)  # toy sizes: two groups
+    xr, yr, valid = _toy_routes()
+    vx, vy, vv = _toy_routes(n=30, seed=5)
+    for y in (yr, vy):
+        y[:, 5] = 0.0  # node 6 (heap order): the chord's middle on every pair
+    pick = np.zeros((3, 90), dtype=np.int64)
+    cfg = TrainConfig(hidden_layers=2, hidden_units=8, batch_size=20, lr=1e-2, max_epochs=6,
+                      seed=6, experts=3, expert_nodes=3)
+    scale = np.sqrt((yr[0] ** 2).mean(axis=(1, 2)))
+    assert constant_nodes(np.maximum(scale, 1e-6)) == (5,)
+    args = (xr[0], yr[0], vx[0], vy[0])
+    kw = dict(routes=(xr, yr, valid, pick), val_routes=(vx, vy, vv), threads=threads)
+    plain, c0, i0 = train_batched(*args, cfg, np.arange(90) % 3, **kw)
+    fixed_cfg = dataclasses.replace(cfg, constant=(5, 1))  # node 2 is an expert's: trained
+    model, curves, info = train_batched(*args, fixed_cfg, np.arange(90) % 3, **kw)
+    net = 3 * 3 + 5 - 3  # network_layout: the experts' 9 networks, then nodes 4..7
+    assert info["constant_networks"] == [net]
+    rows, rows0 = nets._per_net(model), nets._per_net(plain)
+    assert not rows[net].any() and rows0[net].any()
+    others = [j for j in range(model.k) if j != net]
+    assert torch.equal(rows[others], rows0[others])
+    assert info["best_epochs"][net] == 0 and i0["best_epochs"][net] >= 1
+    assert [b for j, b in enumerate(info["best_epochs"]) if j != net] == \
+        [b for j, b in enumerate(i0["best_epochs"]) if j != net]
+    for e in range(len(curves["epoch"])):
+        assert curves["train"][e][net] == 0.0 and curves["val"][e][net] == 0.0
+        assert [v for j, v in enumerate(curves["val"][e]) if j != net] == \
+            [v for j, v in enumerate(c0["val"][e]) if j != net]
+    assert val_at_best(curves, info, net, 0) == 0.0
+    out = model.forward(torch.as_tensor(xr[0][np.r_[np.tile(np.arange(3), 3), 3:7]]))
+    assert not out[net].any()  # exactly the middle of its two inputs
+    # the node's paths bend after an edit: a warm start trains it again from its own initial
+    # weights (from all zero no gradient would reach its hidden layers), so it ends as a
+    # cold start's network does (a shared network's draws are its own training's)
+    yr2, vy2 = yr.copy(), vy.copy()
+    yr2[:, 5], vy2[:, 5] = yr[:, 4], vy[:, 4]
+    kw2 = dict(routes=(xr, yr2, valid, pick), val_routes=(vx, vy2, vv), threads=threads)
+    warm, _, wi = train_batched(xr[0], yr2[0], vx[0], vy2[0], cfg, init_flat=model.flat.numpy(),
+                                **kw2)
+    cold, _, _ = train_batched(xr[0], yr2[0], vx[0], vy2[0], cfg, np.arange(90) % 3, **kw2)
+    assert wi["constant_networks"] == [] and nets._per_net(warm)[net].any()
+    assert torch.equal(nets._per_net(warm)[net], nets._per_net(cold)[net])
+
+
 def test_few_networks_train_as_one_model():
     """Small trainings are all per-step overhead, and two threads only contend for the GIL:
     below SPLIT_MIN_NETWORKS networks the training is one batched model (the grouping

@@ -689,7 +689,9 @@ def test_train_reports_the_share_of_pairs_its_networks_answer_clear(workspace):
             assert workspace.file(paths.MODEL_WEIGHTS).read_bytes() == weights  # 1 thread or 2
         epochs = 3 + sum(r["epochs"] for r in kept)  # a round that did not help is dropped
         assert card["training"]["epochs_run"] == epochs == max(curves["epoch"])
-        assert all(1 <= e <= epochs for e in card["training"]["best_epochs"])
+        constant = set(card["training"]["constant_networks"])  # never trained: epoch 0
+        assert all((e == 0) if j in constant else 1 <= e <= epochs
+                   for j, e in enumerate(card["training"]["best_epochs"]))
         model = load_model(workspace.file(paths.MODEL_DIR))
         smooth = pq.read_table(workspace.file(paths.PATHS_SMOOTH)).to_pydict()
         ends = {pid: (s, g) for pid, s, g in zip(smooth["pair_id"], smooth["start"], smooth["goal"])}
