@@ -360,7 +360,8 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=
         full = _from_flat(np.asarray(init_flat, dtype=np.float32).reshape(-1), sizes, k)
         cold, init = init, _per_net(full)
         # a network that was constant in that model (all zero: no gradient reaches its hidden
-        # layers) and is not now starts from its own initial weights instead
+        # layers) and is not now starts from its own initial weights instead (its epoch 0,
+        # reported as a warm start's is, is then those initial weights)
         revive = (init == 0).all(dim=1) & ~torch.as_tensor(constant_networks(cfg, m))
         init[revive] = cold[revive]
         if assign_init is None and k_exp > 1:  # each pair to the warm expert that fits it best
@@ -414,7 +415,10 @@ def constant_networks(cfg: TrainConfig, m: int) -> np.ndarray:
     other 7); on rooms2d-s1 29 of 84, and each training group's time 25% less (6.1 and
     5.6 s -> 4.6 and 4.5 s).  Only networks the experts share (every network, with one
     expert): an expert's own networks learn other routes than the pair's own.  Where
-    every network would be constant, all train as before."""
+    every network would be constant, all train as before.  Every other network keeps the
+    bytes it would have had (its arithmetic is its own) where the training runs all its
+    epochs (``patience`` 0, the default); with patience, as in a warm start, the
+    constant networks take no part in the stopping rule, so it may stop sooner."""
     k_exp = cfg.experts
     node, expert = network_layout(m, k_exp, min(m, cfg.expert_nodes or m))
     out = np.isin(node, np.asarray(cfg.constant, dtype=np.int64)) & ((expert < 0) | (k_exp == 1))

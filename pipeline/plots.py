@@ -33,22 +33,21 @@ def _save(fig, target: Path) -> None:
     art.write_bytes(target, _png(fig))
 
 
-def learning_curves(target: Path, curves: dict, k: int) -> None:
-    art.write_bytes(target, learning_curves_png(curves, k))
+def learning_curves(target: Path, curves: dict, k: int, constant=()) -> None:
+    art.write_bytes(target, learning_curves_png(curves, k, constant))
 
 
-def learning_curves_png(curves: dict, k: int) -> bytes:
+def learning_curves_png(curves: dict, k: int, constant=()) -> bytes:
     """The learning curves (``curves``: epoch, train, val lists as the train stage keeps
-    them) of ``k`` networks as PNG bytes."""
+    them) of ``k`` networks as PNG bytes; ``constant``: the networks (0-based, the card's
+    ``training.constant_networks``) that were never trained, left out and counted (their
+    losses are the same every epoch, often 0, which a log scale cannot show)."""
     fig = Figure(figsize=(7, 4.2))
     ax = fig.subplots()
     epochs = np.asarray(curves["epoch"])
     train = np.asarray(curves["train"], dtype=np.float64).reshape(len(epochs), k)
     val = np.asarray(curves["val"], dtype=np.float64).reshape(len(epochs), k) if curves["val"] else None
-    # constant networks (their node's target is 0 on every pair: never trained, the same
-    # loss every epoch, often 0, which a log scale cannot show) are left out and counted
-    nets = (np.flatnonzero((train != train[:1]).any(axis=0)) if len(epochs) > 1
-            else np.arange(k))
+    nets = np.setdiff1d(np.arange(k), np.asarray(constant, dtype=np.int64))
     gone = k - len(nets)
     note = (f"{gone} constant network{'s' if gone > 1 else ''} (never trained) left out"
             if gone else None)
@@ -211,6 +210,7 @@ def _curves_child(argv: list[str]) -> int:
     die_with_parent(signal.SIGKILL, int(argv[1]))  # never outlive the train stage
     with open(argv[2]) as fh:
         doc = json.load(fh)
-    sys.stdout.buffer.write(learning_curves_png(doc["curves"], int(doc["k"])))
+    sys.stdout.buffer.write(learning_curves_png(doc["curves"], int(doc["k"]),
+                                                doc.get("constant", ())))
     sys.stdout.buffer.flush()
     return 0

@@ -141,25 +141,41 @@ def offset_targets(xn: np.ndarray, yn: np.ndarray, rows: np.ndarray):
     return off / scale[:, None, None], scale
 
 
-SCALE_FLOOR = 1e-6  # an offset's RMS at or below this (normalised) is no offset at all
+SCALE_FLOOR = 1e-6  # the offsets' scale is at least this (normalised): no division by ~0
+CONSTANT_RMS = 1e-9  # an offset RMS at or below this is rounding, not an offset (measured on
+# rooms2d-s1's 63 nodes: 29 at 1e-16 to 2.5e-16, the next at 6.2e-4)
 
 
-def constant_nodes(scale: np.ndarray) -> tuple:
-    """The nodes (0-based) whose target offset is 0 on the training rows: :func:`offset_targets`'
-    scale at its floor (an RMS of at most 1e-6 of the bounds' half-width), for
-    :func:`pipeline.nets.constant_networks`."""
-    return tuple(np.flatnonzero(np.asarray(scale) <= SCALE_FLOOR).tolist())
+def constant_nodes(xn: np.ndarray, yn: np.ndarray, rows: np.ndarray) -> tuple:
+    """The nodes (0-based) whose target is the middle of their two inputs on every training
+    row (normalised inputs (M, N, 2 dim), targets (M, N, dim)): an offset RMS of at most
+    :data:`CONSTANT_RMS`, for :func:`pipeline.nets.constant_networks`."""
+    if not len(rows):
+        return ()
+    dim = yn.shape[2]
+    off = yn[:, rows] - (xn[:, rows, :dim] + xn[:, rows, dim:]) / 2
+    return tuple(np.flatnonzero(np.sqrt((off ** 2).mean(axis=(1, 2))) <= CONSTANT_RMS).tolist())
 
 
 def val_at_best(curves: dict, info: dict, net: int, best_epoch: int):
     """Network ``net``'s validation loss at its best epoch; epoch 0 is the weights before any
-    training: a warm start's (``warm_start_val``), or a constant network's, whose loss is
-    the same at every epoch."""
+    training: a constant network's (all zero, never trained: its loss is the same every
+    epoch) or a warm start's (``warm_start_val``)."""
     if best_epoch > 0:
         return curves["val"][best_epoch - 1][net]
-    if "warm_start_val" in info:
-        return info["warm_start_val"][net]
-    return curves["val"][0][net]
+    if net in info.get("constant_networks", ()) or "warm_start_val" not in info:
+        return curves["val"][0][net] if curves["val"] else None
+    return info["warm_start_val"][net]
+
+
+def train_at_best(curves: dict, info: dict, net: int, best_epoch: int):
+    """Network ``net``'s training loss at its best epoch, as :func:`val_at_best`; None for a
+    warm start's own weights kept (no epoch trained them on these pairs)."""
+    if best_epoch > 0:
+        return curves["train"][best_epoch - 1][net]
+    if net in info.get("constant_networks", ()):
+        return curves["train"][0][net]
+    return None
 
 
 def normalise(points: np.ndarray, env: Environment) -> np.ndarray:
@@ -205,7 +221,6 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
     meta = art.make_metadata("learning_curves", "train", params.section_dict("train"), env,
                              params.seed, {k_: v for k_, v in info.items() if k_ != "train_seconds"})
     art.write_table(model_dir / "learning_curves.parquet", table, meta)
-    best = [e - 1 for e in info["best_epochs"]]
     card = {
         "card_version": CARD_VERSION,
         "depth": depth,
@@ -238,10 +253,13 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
             "fit_rounds": info.get("fit_rounds"),  # more schedules where they underfit
             # pairs with another valid route (0: the experts trained winner-takes-all)
             "route_pairs": info.get("route_pairs"),
-            # networks not trained: their node's target offset is 0 on every training pair,
-            # so they are all zero and recall puts the point at the middle of its inputs
+            # networks not trained (0-based positions in best_epochs and the weights' first
+            # axis; learning_curves.parquet's network is this + 1): their node's target
+            # offset is 0 on every training pair, so they are all zero and recall puts the
+            # point at the middle of its two inputs
             "constant_networks": info.get("constant_networks", []),
-            "train_loss_at_best": [curves["train"][e][j] if e >= 0 else None for j, e in enumerate(best)],
+            "train_loss_at_best": [train_at_best(curves, info, j, e)
+                                   for j, e in enumerate(info["best_epochs"])],
             "val_loss_at_best": ([val_at_best(curves, info, j, e)
                                   for j, e in enumerate(info["best_epochs"])]
                                  if curves["val"] else None),
@@ -253,7 +271,7 @@ def save_model(model_dir: Path, model, curves, info, env, depth, params: Params,
     if png is None:  # no child, or it failed: draw here (the same bytes)
         from .plots import learning_curves_png
 
-        png = learning_curves_png(curves, k)
+        png = learning_curves_png(curves, k, info.get("constant_networks", ()))
     art.write_bytes(model_dir / "learning_curves.png", png)
 
 
@@ -266,7 +284,7 @@ class CurvesPlot:
 
     TIMEOUT_S = 120  # a child that takes longer is killed, and the plot drawn here
 
-    def __init__(self, curves: dict, k: int):
+    def __init__(self, curves: dict, k: int, constant=()):
         import json
         import os
         import subprocess
@@ -279,7 +297,7 @@ class CurvesPlot:
         try:
             fd, self.data = tempfile.mkstemp(prefix="lmln-curves-", suffix=".json")
             with os.fdopen(fd, "w") as fh:
-                json.dump({"curves": curves, "k": k}, fh)
+                json.dump({"curves": curves, "k": k, "constant": list(constant)}, fh)
             root = str(Path(__file__).resolve().parent.parent)  # this very package, whatever the cwd
             code = ("import sys; sys.path.insert(0, sys.argv[1]); from pipeline.plots import "
                     "_curves_child; sys.exit(_curves_child(sys.argv[1:]))")

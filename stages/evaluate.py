@@ -254,7 +254,8 @@ def _write_plots(root, env, model, oracle_test, recalled, hit, rrt, ids, ep):
     va = curves_tbl.column("val_loss").to_numpy(zero_copy_only=False).reshape(-1, k)
     curves = {"epoch": ep_col.tolist(), "train": tr.tolist(),
               "val": va.tolist() if not np.isnan(va).all() else []}
-    plots.learning_curves(plot_dir / "learning_curves.png", curves, k)
+    plots.learning_curves(plot_dir / "learning_curves.png", curves, k,
+                          model.card.get("training", {}).get("constant_networks", ()))
 
 
 if __name__ == "__main__":

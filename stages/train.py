@@ -190,7 +190,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                       patience=tp.patience, lr_decay=tp.lr_decay,
                       seed=derive_seed(params.seed, "train"), experts=tp.experts,
                       expert_nodes=2**min(tp.expert_levels, depth) - 1,
-                      constant=constant_nodes(scale))
+                      constant=constant_nodes(xn, normalise(data.y, env), tr))
     threads = params.resources.workers  # the experts and the shared networks side by side
     warm = None
     if tp.reuse == "warm" and not reuse.forced():
@@ -226,7 +226,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         (xn[:, tr], yo[:, tr], xn[:, va], yo[:, va]), routes, val_routes, threads)
     plot = None
     try:
-        plot = CurvesPlot(curves, model.k)  # drawn beside the gate's training
+        plot = CurvesPlot(curves, model.k, info.get("constant_networks", ()))  # beside the gate's training
         gate = None
         if tp.experts > 1:  # the gate warm-starts too where the previous model has one of its shape
             dim = env.dimension

@@ -134,7 +134,8 @@ def test_run_all_end_to_end(request, fixture, tmp_path):
     curves = {"epoch": lc["epoch"].unique(maintain_order=True).to_list(),
               "train": lc["train_loss"].to_numpy().reshape(-1, k).tolist(),
               "val": lc["val_loss"].to_numpy().reshape(-1, k).tolist()}
-    drawn = learning_curves_png(curves, k)
+    constant = json.loads(ws.file(paths.MODEL_CARD).read_text())["training"]["constant_networks"]
+    drawn = learning_curves_png(curves, k, constant)
     assert ws.file(f"{paths.MODEL_DIR}/learning_curves.png").read_bytes() == drawn
     assert ws.file(f"{paths.PLOTS}/learning_curves.png").read_bytes() == drawn
     card = json.loads(ws.file(paths.MODEL_CARD).read_text())

@@ -389,7 +389,7 @@ def test_constant_networks_stay_zero_and_leave_every_other_network_the_same_byte
     import dataclasses
 
     from pipeline import nets
-    from pipeline.training import constant_nodes, val_at_best
+    from pipeline.training import constant_nodes, train_at_best, val_at_best
 
     monkeypatch.setattr(nets, "SPLIT_MIN_NETWORKS", 0)  # toy sizes: two groups
     xr, yr, valid = _toy_routes()
@@ -399,8 +399,8 @@ def test_constant_networks_stay_zero_and_leave_every_other_network_the_same_byte
     pick = np.zeros((3, 90), dtype=np.int64)
     cfg = TrainConfig(hidden_layers=2, hidden_units=8, batch_size=20, lr=1e-2, max_epochs=6,
                       seed=6, experts=3, expert_nodes=3)
-    scale = np.sqrt((yr[0] ** 2).mean(axis=(1, 2)))
-    assert constant_nodes(np.maximum(scale, 1e-6)) == (5,)
+    mid = (xr[0, ..., :2] + xr[0, ..., 2:]) / 2  # the toy's targets are offsets from it
+    assert constant_nodes(xr[0], yr[0] + mid, np.arange(90)) == (5,)
     args = (xr[0], yr[0], vx[0], vy[0])
     kw = dict(routes=(xr, yr, valid, pick), val_routes=(vx, vy, vv), threads=threads)
     plain, c0, i0 = train_batched(*args, cfg, np.arange(90) % 3, **kw)
@@ -419,7 +419,7 @@ def test_constant_networks_stay_zero_and_leave_every_other_network_the_same_byte
         assert curves["train"][e][net] == 0.0 and curves["val"][e][net] == 0.0
         assert [v for j, v in enumerate(curves["val"][e]) if j != net] == \
             [v for j, v in enumerate(c0["val"][e]) if j != net]
-    assert val_at_best(curves, info, net, 0) == 0.0
+    assert val_at_best(curves, info, net, 0) == 0.0 == train_at_best(curves, info, net, 0)
     out = model.forward(torch.as_tensor(xr[0][np.r_[np.tile(np.arange(3), 3), 3:7]]))
     assert not out[net].any()  # exactly the middle of its two inputs
     # the node's paths bend after an edit: a warm start trains it again from its own initial
