@@ -242,7 +242,8 @@ def main() -> None:
         for family, dim, seed in () if args.env else SUITE:
             seed = seed if args.seed is None else args.seed
             name = f"{family}{dim}d-s{seed}"
-            cases.append((name, write_layout(family, dim, seed, base / "envs" / f"{name}.yaml")))
+            cases.append((name, write_layout(family, dim, seed, base / "envs" / f"{name}.yaml",
+                                             force=True)))  # the bench's own folder
         if not args.env and (args.seed is None or args.seed == 1):
             cases += [(n, ROOT / "data" / "envs" / f"{n}.yaml") for n in SHIPPED]
         for name, env_file in cases:

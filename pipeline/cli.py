@@ -353,19 +353,22 @@ def preset(name):
               help="Environment file to write (default: data/envs/FAMILY{dim}d-s{seed}.yaml).")
 @click.option("--suite", "suite_dir", type=click.Path(file_okay=False),
               help="Write the whole generated suite of bench/suite.py into this folder instead.")
-def layout(family, dim, seed, out, suite_dir):
+@click.option("--force", is_flag=True,
+              help="Replace a file that holds something else (by default refused, so that a "
+                   "hand-edited environment is never lost).")
+def layout(family, dim, seed, out, suite_dir, force):
     """Write a generated obstacle layout as an environment file (FAMILY: rooms, walls,
     forest, pillars, block), or with --suite DIR the whole benchmark suite."""
     from . import layouts
 
     if suite_dir:
-        for p in layouts.write_suite(Path(suite_dir)):
+        for p in layouts.write_suite(Path(suite_dir), force=force):
             click.echo(p)
         return
     if not family:
         raise InputError(f"name a layout family ({', '.join(layouts.FAMILIES)}) or pass --suite DIR")
     target = Path(out) if out else Path("data/envs") / f"{family}{dim}d-s{seed}.yaml"
-    click.echo(layouts.write_layout(family, dim, seed, target))
+    click.echo(layouts.write_layout(family, dim, seed, target, force=force))
 
 
 if __name__ == "__main__":

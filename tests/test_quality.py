@@ -54,6 +54,32 @@ class TestLayouts:
         suite = workspace.cli("layout", "--suite", "suite", check=True).stdout.split()
         assert len(suite) == len(layouts.SUITE) >= 12
 
+    def test_cli_never_replaces_a_file_that_holds_something_else(self, ws2d):
+        workspace = ws2d
+        target = workspace.path / "data" / "envs" / "rooms2d-s5.yaml"
+        args = ("layout", "rooms", "--dim", "2", "--seed", "5")
+        workspace.cli(*args, check=True)
+        made = target.read_bytes()
+        workspace.cli(*args, check=True)  # the same command again: the same bytes, no error
+        assert target.read_bytes() == made
+        edited = made + b"# a hand edit\n"
+        target.write_bytes(edited)
+        again = workspace.cli(*args)
+        assert again.returncode == 2 and "pass --force" in again.stderr, again.stderr
+        assert target.read_bytes() == edited  # the edit is kept
+        assert workspace.cli(*args, "--force", check=True).stdout.strip().endswith("rooms2d-s5.yaml")
+        assert target.read_bytes() == made
+        for name in ("params.yaml", "dvc.yaml"):  # the workspace's own files, named by mistake
+            before = (workspace.path / name).read_bytes()
+            out = workspace.cli("layout", "block", "-o", name)
+            assert out.returncode == 2 and "Traceback" not in out.stderr
+            assert (workspace.path / name).read_bytes() == before
+        suite = workspace.path / "suite"
+        suite.mkdir()
+        (suite / "rooms2d-s1.yaml").write_text("mine\n")
+        out = workspace.cli("layout", "--suite", "suite")
+        assert out.returncode == 2 and sorted(p.name for p in suite.iterdir()) == ["rooms2d-s1.yaml"]
+
 
 def _detour(start, goal, side):
     """A path around the central block, above (side 1) or below (side -1)."""
