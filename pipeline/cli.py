@@ -250,37 +250,96 @@ def recall(model_dir, start, goal, as_json, repair, full_depth, no_stitch):
     not run (--full-depth runs them all).  Where no expert's candidate (nor a mix of
     them) is clear, the query is split at an expert's midpoint and each half recalled as a
     query of its own, one level shallower (--no-stitch: not)."""
+    import numpy as np
+
     from .recall import load_model
 
     model = load_model(Path(model_dir))
     s, g = _point(start, "start"), _point(goal, "goal")
+    rel, now, warning = _workspace_env(model)  # params.yaml's environment, where it differs
+    if warning:
+        click.echo(f"recall: warning: {warning}", err=True)
     path, verified = model.recall_checked(s, g, adaptive=not full_depth, stitch=not no_stitch)
+    env = model.env
+    if now is not None:  # the file as it is now is the world the path must be clear in
+        env = now
+        for name, p in (("start", s), ("goal", g)):
+            if not now.free(np.asarray([p], dtype=float), inflated=False)[0]:
+                raise InputError(f"--{name} {p} lies inside an obstacle of {rel}, or outside "
+                                 f"its bounds, as the file is now")
+        verified = _free_in(now, path)
     how = "network" if verified else "none"
     if not verified and repair:
-        path, how = _repair_one(model, path)
+        path, how = _repair_one(model, path, env)
         verified = how != "failed"
     if as_json:
-        click.echo(json.dumps({"path": path.tolist(), "verified": bool(verified), "source": how}))
+        click.echo(json.dumps({"path": path.tolist(), "verified": bool(verified), "source": how,
+                               "environment_changed": warning is not None}))
     else:
         for p in path:
             click.echo(" ".join(f"{v:.6f}" for v in p))
+        where = f" with {rel} as the file is now" if now is not None else ""
         click.echo("verified: collision-free" if verified else
-                   "not verified: the recalled path collides; use --repair to replan it", err=True)
+                   f"not verified: the recalled path collides{where}; use --repair to replan it",
+                   err=True)
     if not verified:
         sys.exit(1)
 
 
-def _repair_one(model, path):
-    """Replan the failing segments of one recalled path in a worker process (OMPL)."""
+def _workspace_env(model):
+    """(path, environment, warning) of the environment that params.yaml in the current
+    folder names, where it is not the model's (an obstacle edited since the training, or
+    another file): the environment where it loads with the model's dimension, else None
+    (then the model's own stands and the warning says why); (None, None, None) where there
+    is no workspace here, no environment in the card, or the same environment."""
+    from .env import load_env
+    from .params import load_params
+
+    if model.env is None or not Path("params.yaml").is_file():
+        return None, None, None
+    try:
+        rel = load_params(Path("params.yaml")).env
+    except PipelineError:
+        return None, None, None  # not a workspace recall can read: the model's stands
+    theirs = f"params.yaml's environment ({rel}) is not the one this model was trained for"
+    try:
+        env = load_env(Path(rel))
+    except PipelineError as exc:
+        return rel, None, (f"{theirs}: it does not load ({exc}); the path is checked against the "
+                           f"model's own environment '{model.env.name}' only")
+    if env.canonical_json() == model.env.canonical_json():
+        return None, None, None
+    if env.dimension != model.dim:
+        return rel, None, (f"{theirs}: it has {env.dimension} dimensions, the model {model.dim}; "
+                           f"the path is checked against the model's own environment "
+                           f"'{model.env.name}' only")
+    return rel, env, (f"{theirs} ('{model.env.name}' {model.env.hash[:8]}, the file now "
+                      f"{env.hash[:8]}): the path is checked against the file as it is; "
+                      f"`pipeline run all` trains a model for it")
+
+
+def _free_in(env, path) -> bool:
+    """The path, exactly checked against ``env``'s real obstacles and bounds."""
+    import numpy as np
+
+    from .fastpath import Obstacles
+
+    return bool(Obstacles(env).paths_free(np.asarray(path, dtype=np.float64)[None])[0])
+
+
+def _repair_one(model, path, env=None):
+    """Replan the failing segments of one recalled path in a worker process (OMPL), in
+    ``env`` (default: the model's environment)."""
     import numpy as np
 
     from .params import Resources
     from .parallel import run_chunks
     from .repair import repair_chunk
 
-    if model.env is None:
+    env = env if env is not None else model.env
+    if env is None:
         raise InputError("--repair: the model card names no environment to plan in")
-    job = {"op": repair_chunk, "env": model.env.canonical_json(), "seed": 1,
+    job = {"op": repair_chunk, "env": env.canonical_json(), "seed": 1,
            "planner": {"planner": "RRT", "max_checks": 20000, "time_limit": 10.0},
            "steps": ["reduce_vertices", "partial_shortcut", "simplify_max"],
            "items": [(0, path.tolist(), [])], "chunk": "recall-repair"}

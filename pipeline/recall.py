@@ -310,8 +310,14 @@ class Model:
         (``adaptive``, ``stitch``: as in :meth:`plan`)."""
         args = self._one_args(bool(adaptive), bool(stitch))
         ends = args[8]
-        ends[0] = start
-        ends[1] = goal
+        try:  # two len() calls and numpy's own checks: nothing slower in the way of a fast call
+            if len(start) != self.dim or len(goal) != self.dim:  # (numpy would broadcast one)
+                raise ValueError
+            ends[0] = start
+            ends[1] = goal
+        except (ValueError, TypeError):
+            raise InputError(f"start and goal must each have {self.dim} coordinates, got "
+                             f"{_count(start)} and {_count(goal)}") from None
         ok = self._kernel_one(*args)[1]
         return args[-1].copy(), ok
 
@@ -349,6 +355,11 @@ class Model:
                                      f"environment '{self.env.name}'")
         path, ok = self.plan_one(s, g, adaptive, stitch)
         return path.astype(float), ok
+
+
+def _count(x) -> str:
+    """How many coordinates ``x`` has, for a message (any object: a ragged list too)."""
+    return str(len(x)) if hasattr(x, "__len__") else "1"
 
 
 def _bounds_only(model):

@@ -10,11 +10,13 @@ import jsonschema
 import numpy as np
 import polars as pl
 import pytest
+import yaml
 from mcap.reader import make_reader
 
 from conftest import TINY_2D
 from pipeline import paths
 from pipeline.env import parse_env
+from pipeline.errors import InputError
 from pipeline.evaluation import METRIC_KEYS, TIMING_KEYS, collides, path_ok
 from pipeline.fastpath import MIXED, STITCHED
 from pipeline.parallel import run_in_subprocess
@@ -197,6 +199,41 @@ def test_recall_rejects_points_outside_or_in_obstacles(finished, tmp_path):
     assert out.returncode == 2 and "expected 2 coordinates" in out.stderr
     out = ws2d.cli("recall", "--start", "0.3", "-0.3", "--goal", "0.8,-0.8")  # a space, not a comma
     assert out.returncode == 2 and "one comma-separated value, e.g. --start -0.8,0.8" in out.stderr
+
+
+def test_recall_checks_the_path_against_an_environment_edited_since_training(finished, tmp_path):
+    """A model whose environment is not params.yaml's any more (an obstacle added since it was
+    trained): recall says so and verifies against the file as it is, not the model's copy."""
+    ws2d = finished.copy_to(tmp_path / "copy")
+    query = ("recall", "--start", "-0.8,0.8", "--goal", "0.8,-0.8", "--json")
+    before = ws2d.cli(*query)
+    assert json.loads(before.stdout)["environment_changed"] is False
+    assert "has changed" not in before.stderr
+    rel = yaml.safe_load(ws2d.file("params.yaml").read_text())["env"]
+    doc = yaml.safe_load(ws2d.file(rel).read_text())
+    # a wall from bottom to top at x in [0.3, 0.4]: every path from start to goal crosses it
+    doc["obstacles"].append({"box": {"low": [0.3, -1.0], "high": [0.4, 1.0]}})
+    ws2d.file(rel).write_text(yaml.safe_dump(doc, sort_keys=False))
+    after = ws2d.cli(*query)
+    answer = json.loads(after.stdout)
+    assert answer["environment_changed"] is True and answer["verified"] is False
+    assert after.returncode == 1 and "is not the one this model was trained for" in after.stderr
+    assert answer["path"] == json.loads(before.stdout)["path"]  # the same networks' answer
+    text = ws2d.cli(*query[:-1])
+    assert text.returncode == 1 and "collides with" in text.stderr and "as the file is now" in text.stderr
+    inside = ws2d.cli("recall", "--start", "0.35,0.8", "--goal", "0.8,-0.8")  # in the new wall only
+    assert inside.returncode == 2 and "inside an obstacle of" in inside.stderr
+    assert inside.stderr.index("warning") < inside.stderr.index("error")  # said first
+    ws2d.file(rel).write_text("obstacles: [[[\n")  # a file that does not load: the model's stands
+    broken = ws2d.cli(*query)
+    assert "does not load" in broken.stderr and "model's own environment" in broken.stderr
+    assert json.loads(broken.stdout)["environment_changed"] is True
+    assert broken.returncode == before.returncode
+    from pipeline.recall import load_model
+
+    model = load_model(ws2d.file(paths.MODEL_DIR))
+    with pytest.raises(InputError, match="2 coordinates"):  # the fast path: a clear error too
+        model.plan_one([-0.8, 0.8, 0.0, 0.0], [0.8, -0.8])
 
 
 def test_curves_plot_child_draws_the_same_bytes_and_a_failed_child_falls_back(monkeypatch):
