@@ -12,7 +12,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import DagError, InputError, ParamsError
+from .errors import DagError, EnvironmentFileError, InputError, ParamsError
 from .inputs import load_yaml, short
 
 DVC_FILE = "dvc.yaml"
@@ -219,6 +219,12 @@ def parse_dag(doc, params_doc: dict, root: Path, source: str = DVC_FILE) -> Dag:
     for st in stages.values():
         for dep in st.deps:
             if dag.producer_of(dep) is None and not (root / dep).exists():
+                env_rel = params_doc.get("env") if isinstance(params_doc, dict) else None
+                if isinstance(env_rel, str) and dep == _norm(env_rel):
+                    # the active environment, named in params.yaml: the user's to fix there
+                    raise EnvironmentFileError(dep, None, "file not found; 'env:' in params.yaml "
+                                                          "must name an environment file such as "
+                                                          "data/envs/paper2d.yaml")
                 raise DagError(f"{source}: stage '{st.name}': dependency '{dep}' does not exist and "
                                f"no stage produces it")
     _check_acyclic(dag)

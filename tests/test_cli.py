@@ -81,7 +81,8 @@ def test_status_refuses_a_value_that_run_would_refuse(ws2d):
 
 def test_status_refuses_an_environment_that_run_would_refuse(ws2d):
     """An environment file that does not load (malformed YAML, a box without its high
-    corner: exit 3) or is missing (dvc.yaml's dependency: exit 5) makes `pipeline status`
+    corner: exit 3) or is missing (exit 3 too, naming params.yaml's `env:`, not dvc.yaml,
+    whose dependency it is: a typo in the path is the user's to fix there) makes `pipeline status`
     exit as `pipeline run` does, with its message, before any list of stale stages, in every
     output mode."""
     ws2d.cli("run", "sample", check=True)
@@ -93,7 +94,7 @@ def test_status_refuses_an_environment_that_run_would_refuse(ws2d):
     for bad, code, says in ((good + "obstacles: [[[\n", 3, "malformed YAML"),
                             (yaml.safe_dump({**doc, "obstacles": [no_size] + doc["obstacles"][1:]}),
                              3, env.name),
-                            (None, 5, "does not exist")):
+                            (None, 3, "file not found; 'env:' in params.yaml")):
         if bad is None:
             env.unlink()
         else:
