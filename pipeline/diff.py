@@ -5,7 +5,8 @@ A version is one of:
 * ``workspace``: the files as they are now (hashed, so unrun edits show);
 * ``run:N``: the dvc.lock recorded after the N-th run (``run:-1`` the latest,
   ``run:-2`` the one before); every `pipeline run` that ran or restored a
-  stage records one under ``.pipeline/history/``;
+  stage records one under ``.pipeline/history/``, also one that failed or was
+  interrupted after some of its stages ran (dvc.lock then holds those);
 * any git revision (``HEAD``, ``HEAD~1``, a tag): that commit's dvc.lock.
 
 Old artefacts are read from the content-addressed cache by their hash, so a
@@ -21,7 +22,7 @@ from pathlib import Path
 
 from .cache import Cache, CorruptObject
 from .dag import PARAMS_FILE, Dag, topo_order
-from .errors import ArtifactError, PipelineError
+from .errors import ArtifactError, InputError, PipelineError
 from .hashing import Hasher
 from .inputs import load_yaml, parse_yaml
 from .lockfile import _damaged, current_entry, parse_lock
@@ -57,6 +58,17 @@ def _history(root: Path) -> list[Path]:
     return sorted((root / HISTORY).glob("*.lock"))
 
 
+def _stopped(path: Path) -> bool:
+    """Whether this history copy is of a run that failed or was interrupted (its first line's
+    ``"stopped": true``, :meth:`pipeline.runner.Runner._save_history`)."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            head = fh.readline()
+        return head.startswith("#") and bool(json.loads(head[1:]).get("stopped"))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def resolve(spec: str, dag: Dag) -> Version:
     root = Path(dag.root)
     if spec == "workspace":
@@ -68,17 +80,22 @@ def resolve(spec: str, dag: Dag) -> Version:
         runs = _history(root)
         try:
             n = int(spec[4:])
+            if n == 0:
+                raise IndexError
             path = runs[n] if n < 0 else runs[n - 1]
         except (ValueError, IndexError):
-            raise PipelineError(f"no recorded run '{spec}': {len(runs)} runs are recorded; use "
-                                f"run:1..run:{len(runs)} or run:-1 (the latest)") from None
-        return Version(spec, parse_lock(load_yaml(path, lambda pr: _damaged(path, pr)), path))
+            raise InputError(f"no recorded run '{spec}': {len(runs)} runs are recorded; use "
+                             f"run:1..run:{len(runs)} or run:-1 (the latest)") from None
+        version = Version(spec, parse_lock(load_yaml(path, lambda pr: _damaged(path, pr)), path))
+        if _stopped(path):
+            version.label = f"{spec} (a run that stopped after some stages)"
+        return version
     try:
         data = subprocess.run(["git", "show", f"{spec}:dvc.lock"], cwd=root, capture_output=True,
                               check=True).stdout
     except (subprocess.CalledProcessError, FileNotFoundError):
-        raise PipelineError(f"'{spec}' is neither 'workspace', 'run:N', nor a git revision with a "
-                            f"committed dvc.lock") from None
+        raise InputError(f"'{spec}' is neither 'workspace', 'run:N', nor a git revision with a "
+                         f"committed dvc.lock") from None
     where = f"{spec}:dvc.lock"
     try:
         text = data.decode("utf-8")

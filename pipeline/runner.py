@@ -14,6 +14,7 @@ after it succeeds, so a killed or failed stage stays stale and reruns next time.
 from __future__ import annotations
 
 import contextlib
+import copy
 import fcntl
 import json
 import os
@@ -420,12 +421,21 @@ class Runner:
             imported, skip, problems = self.imports(names, restore=not dry)
             if problems:
                 raise ArtifactError("; ".join(f"stage '{k}': {v}" for k, v in problems.items()))
+            before = copy.deepcopy(self.lock)
             try:
                 self._run_stages(names, results, force, dry, lock, imported, skip)
             finally:
-                if self._ahead is not None:
-                    self._ahead.close()
-                    self._ahead = None
+                try:
+                    if self._ahead is not None:
+                        self._ahead.close()
+                        self._ahead = None
+                finally:
+                    # a run that failed or was interrupted after some stages ran is a version
+                    # too: dvc.lock holds them, so `pipeline diff`'s run:-1 must be after them
+                    if not dry and (self.lock != before
+                                    or any(r.status in ("ran", "restored") for r in results)):
+                        self._save_history(complete=len(results) == len(names) and not any(
+                            r.status in ("failed", "blocked") for r in results))
         self.hasher.save()
         return results
 
@@ -483,8 +493,6 @@ class Runner:
                 raise
             self.echo(f"Stage '{name}' done in {secs:.1f} s")
             results.append(StageResult(name, "ran", secs))
-        if not dry and any(r.status in ("ran", "restored") for r in results):
-            self._save_history()
 
     def imports(self, names: list[str], restore: bool = False) -> tuple[dict, set, dict]:
         """Imports that stand, the stages of ``names`` they make unnecessary, and the
@@ -497,13 +505,17 @@ class Runner:
         sinks = [n for n in names if not any(d in names for d in self.dag.downstream(n))]
         return imported, superseded(self.dag, names, imported, sinks), problems
 
-    def _save_history(self) -> None:
-        """Keep a copy of dvc.lock per run, for `pipeline diff run:N` (a full disk only warns)."""
+    def _save_history(self, complete: bool = True) -> None:
+        """Keep a copy of dvc.lock per run, for `pipeline diff run:N` (a full disk only warns);
+        ``complete`` False: the run failed or was interrupted after some of its stages ran
+        (the copy says so: ``"stopped": true`` in its first line)."""
         hist = self.root / HISTORY
         try:
             hist.mkdir(parents=True, exist_ok=True)
             n = len(list(hist.glob("*.lock")))
             meta = {"time": time.strftime("%Y-%m-%d %H:%M:%S")}
+            if not complete:
+                meta["stopped"] = True
             target = hist / f"{n + 1:05d}.lock"
             tmp = hist / f".{n + 1:05d}.lock.{os.getpid()}.tmp"
             try:

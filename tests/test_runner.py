@@ -151,8 +151,25 @@ def test_diff_of_params_metrics_and_two_files(finished, tmp_path):
     assert "modified  metrics/evaluate.json" in out and "collision_free_rate" in out
     out = ws2d.cli("diff", str(keep), paths.PATHS_SMOOTH, check=True).stdout
     assert "rows: 40 -> 40" in out and "path length: mean" in out
-    bad = ws2d.cli("diff", "run:99")
-    assert bad.returncode != 0 and "no recorded run 'run:99'" in bad.stderr
+    for spec in ("run:99", "run:0", "nosuchrev"):  # bad command-line input: exit 2
+        bad = ws2d.cli("diff", spec)
+        assert bad.returncode == 2 and "Traceback" not in bad.stderr, (spec, bad.stderr)
+    assert "no recorded run 'run:99'" in ws2d.cli("diff", "run:99").stderr
+    # a run that fails after some stages ran is a version of its own: dvc.lock holds them
+    hist = sorted(ws2d.file(".pipeline/history").glob("*.lock"))
+    params["filter"]["max_std"] = 2.5
+    params["train"]["batch_size"] = 10_000  # the train stage refuses it, after filter..midpoints
+    ws2d.file("params.yaml").write_text(yaml.safe_dump(params))
+    failed = ws2d.cli("run", "all")
+    assert failed.returncode != 0 and "train.batch_size" in failed.stderr
+    after = sorted(ws2d.file(".pipeline/history").glob("*.lock"))
+    assert len(after) == len(hist) + 1
+    head, body = after[-1].read_text().split("\n", 1)
+    assert '"stopped": true' in head and body == ws2d.file("dvc.lock").read_text()
+    out = ws2d.cli("diff", check=True).stdout  # the run before the latest against the workspace
+    assert "filter.max_std: 2.0 -> 2.5" in out and "plan.restarts" not in out, out
+    out = ws2d.cli("diff", "run:-1", "workspace", check=True).stdout
+    assert "train.batch_size" in out and "filter.max_std" not in out, out
 
 
 def test_import_shared_smoothed_paths(finished, tmp_path):
