@@ -11,7 +11,7 @@ import pyarrow.compute  # noqa: F401  (pa.compute: not loaded by every artefact'
 import pyarrow.parquet as pq
 
 from . import artifacts as art
-from .errors import ArtifactError
+from .errors import ArtifactError, InputError
 
 
 def _fmt(v) -> str:
@@ -29,6 +29,20 @@ def inspect_data(path: Path) -> dict:
         return art.read_json(card)
     if path.suffix == ".json":
         return art.read_json(path)
+    if path.is_file() and path.suffix != ".parquet":
+        try:
+            with open(path, "rb") as fh:
+                head = fh.read(8)
+        except OSError as exc:
+            raise ArtifactError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+        if head.startswith(b"\x89MCAP") or path.suffix == ".mcap":
+            return _mcap_data(path)
+        if path.suffix == ".safetensors":
+            return _safetensors_data(path)
+        if not head.startswith(b"PAR1"):
+            raise InputError(f"{path}: not a file that inspect reads: it reads Parquet datasets, "
+                             f"model folders (models/lmln), JSON reports, MCAP files and "
+                             f"safetensors weights")
     meta = art.read_metadata(path)
     try:
         pf = pq.ParquetFile(path)
@@ -40,6 +54,56 @@ def inspect_data(path: Path) -> dict:
             "size": path.stat().st_size, "metadata": meta,
             "columns": [{"name": f.name, "type": str(f.type),
                          "summary": _summary(table.column(f.name)).strip()} for f in table.schema]}
+
+
+def _mcap_data(path: Path) -> dict:
+    """An MCAP file's summary: its channels (topic, encoding, schema) with their message counts
+    and the log-time range, as the file's own summary section records them."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            header = reader.get_header()
+            summary = reader.get_summary()
+    except (McapError, OSError, ValueError, EOFError) as exc:
+        raise ArtifactError(f"{path}: not a readable MCAP file ({exc}); it may be truncated or "
+                            f"corrupted: rerun the stage that makes it") from None
+    if summary is None or summary.statistics is None:
+        raise ArtifactError(f"{path}: an MCAP file without its summary section; it may be "
+                            f"truncated: rerun the stage that makes it")
+    st = summary.statistics
+    schemas = summary.schemas
+    return {"path": str(path), "format": "mcap", "size": path.stat().st_size,
+            "library": header.library, "profile": header.profile,
+            "messages": st.message_count,
+            "log_time_s": [st.message_start_time / 1e9, st.message_end_time / 1e9],
+            "channels": [{"topic": ch.topic, "encoding": ch.message_encoding,
+                          "schema": schemas[ch.schema_id].name if ch.schema_id in schemas else None,
+                          "messages": st.channel_message_counts.get(cid, 0)}
+                         for cid, ch in sorted(summary.channels.items())]}
+
+
+def _safetensors_data(path: Path) -> dict:
+    """A safetensors file's tensors: name, dtype and shape (the header only)."""
+    try:
+        with open(path, "rb") as fh:
+            n = int.from_bytes(fh.read(8), "little")
+            if not 0 < n <= path.stat().st_size - 8:
+                raise ValueError("a header length beyond the file")
+            header = json.loads(fh.read(n))
+        if not isinstance(header, dict) or not all(
+                isinstance(v, dict) for k, v in header.items() if k != "__metadata__"):
+            raise ValueError("its header is not a map of tensors")
+    except (OSError, ValueError) as exc:
+        raise ArtifactError(f"{path}: not a readable safetensors file ({exc}); it may be "
+                            f"truncated or corrupted: rerun the stage that makes it") from None
+    meta = header.pop("__metadata__", None)
+    return {"path": str(path), "format": "safetensors", "size": path.stat().st_size,
+            "metadata": meta,
+            "tensors": [{"name": k, "dtype": v.get("dtype"), "shape": v.get("shape")}
+                        for k, v in sorted(header.items())]}
 
 
 def describe(path: Path) -> str:

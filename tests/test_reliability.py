@@ -184,6 +184,25 @@ def test_unknown_stage_and_option(ws):
 
 # -- bad artefacts ---------------------------------------------------------------------------
 
+def test_inspect_reads_every_kind_of_artefact_and_names_what_it_does_not(ws, tmp_path):
+    """The MCAP file and the weights are artefacts too: inspect summarises them (it used to
+    call them corrupt Parquet files); a file of another kind gets exit 2 and what it reads."""
+    mcap = json.loads(ws.cli("inspect", "--json", paths.EVAL_MCAP, check=True).stdout)
+    topics = {c["topic"]: c["messages"] for c in mcap["channels"]}
+    card = json.loads(ws.file(paths.MODEL_CARD).read_text())
+    assert mcap["format"] == "mcap" and topics == {"/environment": 1,
+                                                   "/paths": card["split"]["n_test"]}
+    assert mcap["messages"] == sum(topics.values())
+    st = json.loads(ws.cli("inspect", "--json", paths.MODEL_WEIGHTS, check=True).stdout)
+    shapes = {t["name"]: t["shape"] for t in st["tensors"]}
+    assert st["format"] == "safetensors" and shapes["layers.0.weight"][0] == card["networks"]
+    assert "safetensors" in ws.cli("inspect", paths.MODEL_WEIGHTS, check=True).stdout
+    assert_clean_failure(ws.cli("inspect", "params.yaml"), 2, "not a file that inspect reads")
+    trunc = tmp_path / "trunc.mcap"
+    trunc.write_bytes(ws.file(paths.EVAL_MCAP).read_bytes()[:200])
+    assert_clean_failure(ws.cli("inspect", str(trunc)), 6, "trunc.mcap", "truncated or corrupted")
+
+
 def test_truncated_and_foreign_parquet_files(ws, tmp_path):
     good = ws.file(paths.MIDPOINTS).read_bytes()
     trunc = tmp_path / "trunc.parquet"
