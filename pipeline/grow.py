@@ -53,11 +53,14 @@ class Growth:
     cap_key: str = "run.max_pairs"
     pairs: int = 0  # with the width: the pairs, which grow no further, and their cap
     pairs_cap: int = 0
+    depth_limited: bool = False  # blocked because the depth's points are the limit, not the fit
 
     def message(self) -> str:
         why = (f"run all: recall answers {self.share * 100:.1f}% of the training pairs with a "
-               f"clear path (train.fit_target {self.target * 100:g}%): the networks underfit "
-               f"this layout")
+               f"clear path (train.fit_target {self.target * 100:g}%)")
+        if self.depth_limited:
+            return f"{why}; {self.key} stays {self.old}: {self.blocked}"
+        why += ": the networks underfit this layout"
         if self.blocked:
             return f"{why}; {self.key} stays {self.old}: {self.blocked}"
         if self.key == "train.hidden_units":
@@ -87,6 +90,15 @@ def decide(root: Path, results=()) -> Growth | None:
         return None  # no model, a damaged one, or one from before the share was measured
     if not isinstance(share, (int, float)) or share != share or share >= target:
         return None
+    from .training import depth_limit  # (the train stage's warning says the same)
+
+    limit = depth_limit(root, float(share), target)
+    if limit:  # not the networks: the depth's points, which more pairs or width do not move
+        key, old = (("sample.n_pairs", n) if cap > n else ("train.hidden_units", width))
+        return Growth(old=old, new=old, share=float(share), target=target,
+                      cap=cap if cap > n else width_cap, blocked=limit, key=key,
+                      cap_key="run.max_pairs" if cap > n else "run.max_hidden_units",
+                      depth_limited=True)
     if cap <= n:  # the pairs at their cap: the networks are too small for this layout
         return Growth(old=width, new=min(width_cap, 2 * width), share=float(share),
                       target=target, cap=width_cap, key="train.hidden_units",

@@ -11,6 +11,7 @@ import pyarrow.compute as pc
 
 from . import artifacts as art
 from . import paths
+from .errors import PipelineError
 from .env import Environment
 from .seeds import derive_seed
 from .params import Params
@@ -155,6 +156,33 @@ def constant_nodes(xn: np.ndarray, yn: np.ndarray, rows: np.ndarray) -> tuple:
     dim = yn.shape[2]
     off = yn[:, rows] - (xn[:, rows, :dim] + xn[:, rows, dim:]) / 2
     return tuple(np.flatnonzero(np.sqrt((off ** 2).mean(axis=(1, 2))) <= CONSTANT_RMS).tolist())
+
+
+def depth_limit(root: Path, share: float, target: float) -> str | None:
+    """Why more pairs or wider networks would not help, or None: the midpoints stage's depth
+    is the limit where the dataset's own 2^d + 1 points keep fewer than ``target`` of its
+    paths clear of the real obstacles (its ``oracle_real_obstacles``: the ceiling) and the
+    networks already answer as many training pairs as that (``share``).  Then the points
+    are too few (``midpoints.max_depth``, or a fixed ``midpoints.depth``), not the data."""
+    try:
+        meta = art.read_metadata(root / paths.MIDPOINTS)
+        depth = int(meta["extra"]["depth"])
+        choice = meta["extra"]["depth_choice"]
+        ceiling = float(choice["oracle_real_obstacles"])
+    except (PipelineError, KeyError, TypeError, ValueError):
+        return None  # no dataset, or one from before the choice was recorded
+    if ceiling >= target or share < ceiling:
+        return None
+    if choice.get("rule") != "auto":
+        raise_it = "raise midpoints.depth (or set it to auto)"
+    elif depth >= int(meta.get("params", {}).get("max_depth", depth)):
+        raise_it = "raise midpoints.max_depth for more points per path"
+    else:  # auto stopped below its cap: its own target was met at the inflated clearance
+        raise_it = ("raise midpoints.oracle_target (the share of paths the depth must keep "
+                    "clear), or lower train.fit_target")
+    return (f"the depth is the limit, not the data: at depth {depth} the dataset's own points "
+            f"keep only {ceiling * 100:.1f}% of its paths clear of the obstacles, and recall "
+            f"already answers {share * 100:.1f}%; {raise_it}")
 
 
 def val_at_best(curves: dict, info: dict, net: int, best_epoch: int):

@@ -20,7 +20,7 @@ from pipeline.progress import say
 from pipeline.seeds import derive_seed
 from pipeline.stage_main import stage_main
 from pipeline.training import (GATE_LAYERS, GATE_UNITS, CurvesPlot, MidpointData, constant_nodes,
-                               first_routes, normalise, normalise_inputs, offset_targets,
+                               depth_limit, first_routes, normalise, normalise_inputs, offset_targets,
                                route_clusters, route_tables, save_model, split_pairs, val_at_best)
 
 
@@ -86,7 +86,7 @@ def train_gate(model, xn, yo, tr, va, cfg, env=None, depth=None, scale=None, sta
 
 
 def underfit_note(clear: dict, target: float, n_pairs: int, max_pairs: int, units: int = 0,
-                  max_units: int = 0) -> str | None:
+                  max_units: int = 0, limit: str | None = None) -> str | None:
     """The train stage's warning where the networks do not fit their own training pairs
     (a share below ``target``, train.fit_target): a layout whose recall will need repair
     more often, and what raises it (README: Layouts of other kinds, measured): more pairs,
@@ -96,6 +96,9 @@ def underfit_note(clear: dict, target: float, n_pairs: int, max_pairs: int, unit
     if share is None or share >= target:
         return None
     val = f", {clear['val'] * 100:.1f}% of the validation pairs" if "val" in clear else ""
+    if limit:  # (pipeline.training.depth_limit) the points per path, not the networks
+        return (f"train: warning: recall answers only {share * 100:.1f}% of the training pairs"
+                f"{val} with a collision-free path: {limit}")
     if max_pairs > n_pairs:
         more = (f"more pairs raise it: `pipeline run all` doubles sample.n_pairs, up to "
                 f"run.max_pairs ({max_pairs})")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import TINY_2D
+from conftest import TINY_2D, make_workspace
 from pipeline import feasibility, layouts, paths
 from pipeline.env import load_env, parse_env
 from pipeline.evaluation import collides
@@ -892,6 +892,64 @@ def test_growing_the_pairs_edits_params_files_of_every_shape(tmp_path):
     p.write_text("env: e.yaml\ntrain:\n  n_test: 4\n")  # the width left to its default
     set_param(p, "train.hidden_units", 30, 60, "run.max_hidden_units")
     assert load_params(p).train.hidden_units == 60 and load_params(p).train.n_test == 4
+
+
+def test_no_growth_where_the_depth_is_the_limit(tmp_path):
+    """Where the dataset's own points at the chosen depth keep fewer paths clear than
+    train.fit_target (auto capped by midpoints.max_depth, or a fixed depth) and recall already
+    answers as many training pairs, more pairs or wider networks cannot help: no growth, and
+    the warning names the depth (found by a user: max_depth 1 grew the pairs in vain)."""
+    import pyarrow as pa
+
+    from pipeline import artifacts as art
+    from pipeline import grow
+    from stages.train import underfit_note
+
+    env = parse_env(copy.deepcopy(TINY_2D))
+
+    def dataset(rule, ceiling):
+        choice = {"rule": rule, "target": 0.995, "clearance": 0.5, "oracle_by_depth": {"1": 0.3},
+                  "oracle_real_obstacles": ceiling}
+        meta = art.make_metadata("midpoints", "midpoints", {}, env, 7,
+                                 {"depth": 1, "networks": 1, "depth_choice": choice})
+        (tmp_path / "data").mkdir(exist_ok=True)
+        art.write_table(tmp_path / paths.MIDPOINTS, pa.table({"pair_id": pa.array([], pa.int64())}),
+                        meta)
+
+    from pipeline.training import depth_limit
+
+    assert depth_limit(tmp_path, 0.84, 0.99) is None  # no dataset: nothing to say
+    dataset("auto", 0.787)
+    limit = depth_limit(tmp_path, 0.844, 0.99)
+    assert "at depth 1 the dataset's own points keep only 78.7%" in limit
+    assert "raise midpoints.max_depth" in limit
+    assert depth_limit(tmp_path, 0.70, 0.99) is None  # below the ceiling: the fit, not the depth
+    dataset("fixed", 0.787)
+    assert "raise midpoints.depth" in depth_limit(tmp_path, 0.80, 0.99)
+    dataset("auto", 0.995)
+    assert depth_limit(tmp_path, 0.90, 0.99) is None  # the ceiling is above the target
+    (tmp_path / "w").mkdir()
+    ws = make_workspace(tmp_path / "w")  # and in a real run: a fixed depth 1 on TINY_2D
+    rel = ws.write_env(copy.deepcopy(TINY_2D))
+    over = {"midpoints": {"depth": 1}, "train": {"fit_target": 0.99}}
+    ws.write_params(rel, **over, run={"max_pairs": 80})
+    ws.cli("run", "all", check=True)  # (the pairs may grow first: below the ceiling, the fit)
+    n = ws.params().sample.n_pairs
+    ceiling = art.read_metadata(ws.file(paths.MIDPOINTS))["extra"]["depth_choice"]
+    ceiling = ceiling["oracle_real_obstacles"]
+    share = json.loads(ws.file(paths.MODEL_CARD).read_text())["training"]["clear_share"]["train"]
+    assert ceiling < 0.99  # the layout bends: one point per path is too few
+    assert share >= ceiling, (share, ceiling)  # (this run's numbers: 83.1% against 78.8%)
+    ws.write_params(rel, **over, sample={"n_pairs": n}, run={"max_pairs": 4 * n})
+    proc = ws.cli("run", "all", check=True)  # nothing is stale, and the pairs may grow: no
+    assert f"sample.n_pairs stays {n}: the depth is the limit" in proc.stderr, proc.stderr
+    assert "raise midpoints.depth" in proc.stderr and "Running stage" not in proc.stdout
+    assert ws.params().sample.n_pairs == n
+    note = underfit_note({"train": 0.844}, 0.99, 300, 600, 30, 60, limit)
+    assert "the depth is the limit" in note and "doubles" not in note
+    msg = grow.Growth(old=300, new=300, share=0.844, target=0.99, cap=600, blocked=limit,
+                      depth_limited=True).message()
+    assert "sample.n_pairs stays 300: the depth is the limit" in msg and "underfit" not in msg
 
 
 def test_the_underfit_warning_names_the_growth_that_comes():
