@@ -103,6 +103,10 @@ def run(ctx, target, downstream, single, force, dry, no_grow, quiet):
     pairs at that cap, it doubles train.hidden_units, at most to run.max_hidden_units."""
     from . import dag as dagmod, runner
 
+    if single and downstream:
+        raise InputError("--single and --downstream contradict each other: --single runs the "
+                         "stage alone, --downstream the stage and every stage that depends on it")
+
     quiet = quiet or ctx.obj["quiet"]
     if quiet:
         _quiet_env()
@@ -184,6 +188,9 @@ def status(ctx, as_json, quiet):
 def dag(mermaid, as_json):
     """Show the stage graph of dvc.yaml: each stage, in order, with the stages it reads from."""
     from . import dag as dagmod
+
+    if mermaid and as_json:
+        raise InputError("--mermaid and --json: choose one format")
 
     d = dagmod.load_dag(Path("."))
     order = dagmod.topo_order(d)

@@ -55,7 +55,8 @@ def run_midpoints(params: Params, root: Path = Path(".")) -> dict:
         f"({consensus['pairs_rerouted']} of {len(routes)} pairs took a shorter route); depth {depth} "
         f"({choice['rule']}; paths clear by {mp.clearance:g} x inflation: {shown}; "
         f"real obstacles at depth {depth}: {real * 100:.1f}%): {2**depth - 1} network tables; "
-        f"{alt_stats['pairs_with_alternatives']} pairs have other valid routes "
+        f"{alt_stats['pairs_with_alternatives']} "
+        f"{'pair has' if alt_stats['pairs_with_alternatives'] == 1 else 'pairs have'} other valid routes "
         f"({alt_stats['mean_alternatives']:.2f} per pair, at most {alt_stats['max_alternatives']})")
     if mp.depth == "auto" and rates[depth] < mp.oracle_target:
         say(f"midpoints: warning: even depth {depth} (midpoints.max_depth) keeps only "

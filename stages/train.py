@@ -269,11 +269,13 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         switched = route_switch_note(warm[3], route_pairs, n_pairs)
         if switched:
             say(switched)
-    say(f"train: {data.k} networks{experts} on {len(train_ids)} pairs ({len(val_ids)} validation, "
+    say(f"train: {data.k} network{'s' if data.k != 1 else ''}{experts} on {len(train_ids)} pairs ({len(val_ids)} validation, "
         f"{len(test_ids)} held out), {info['epochs_run']} epochs in {info['train_seconds']:.2f} s; "
         f"best validation epochs {info['best_epochs']}")
+    share = info["clear_share"].get("train")
     note = underfit_note(info["clear_share"], tp.fit_target, params.sample.n_pairs,
-                         params.run.max_pairs, tp.hidden_units, params.run.max_hidden_units)
+                         params.run.max_pairs, tp.hidden_units, params.run.max_hidden_units,
+                         depth_limit(root, share, tp.fit_target) if share is not None else None)
     if note:
         say(note)
     return {**info, "final_val": final_val}

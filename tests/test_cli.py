@@ -109,3 +109,12 @@ def test_status_refuses_an_environment_that_run_would_refuse(ws2d):
         env.write_text(good)
     st = ws2d.cli("status")
     assert st.returncode == 1 and st.stdout.startswith("plan:"), st
+
+
+def test_contradicting_options_are_refused(ws2d):
+    """Options that cannot both hold are refused (exit 2), not one of them silently dropped."""
+    out = ws2d.cli("run", "train", "--single", "--downstream")
+    assert out.returncode == 2 and "contradict" in out.stderr and "Traceback" not in out.stderr
+    assert not ws2d.file("dvc.lock").exists()  # nothing ran
+    out = ws2d.cli("dag", "--mermaid", "--json")
+    assert out.returncode == 2 and "choose one format" in out.stderr and out.stdout == ""

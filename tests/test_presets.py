@@ -29,6 +29,9 @@ def test_apply_preset_keeps_env_and_refuses_unknown(workspace):
     workspace.write_params("data/envs/paper3d.yaml")
     out = workspace.cli("preset", "paper", check=True)
     assert "paper" in out.stdout
+    # the replaced file's own values are listed: a user's edits are not lost unseen
+    assert "the values it replaced (old -> new):" in out.stdout, out.stdout
+    assert "\n  plan.restarts: 2 -> 1\n" in out.stdout and "env:" not in out.stdout.split("\n", 1)[1]
     p = load_params(workspace.path / "params.yaml")
     assert p.env == "data/envs/paper3d.yaml" and p.plan.restarts == 1 and p.midpoints.depth == 2
     text = (workspace.path / "params.yaml").read_text()
