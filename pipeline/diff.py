@@ -40,15 +40,15 @@ class Version:
     def params(self) -> dict:
         out = {}
         for st in self.stages.values():
-            out.update(_flatten((st.get("params") or {}).get(PARAMS_FILE, {})))
+            out.update(flatten((st.get("params") or {}).get(PARAMS_FILE, {})))
         return out
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
+def flatten(d: dict, prefix: str = "") -> dict:
     out = {}
     for k, v in d.items():
         if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
+            out.update(flatten(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out

@@ -193,19 +193,25 @@ def write_layout(family: str, dim: int, seed: int, target: Path, force: bool = F
     target = Path(target)
     if target.is_dir():
         raise InputError(f"{target}: is a folder; name the environment file to write (-o FILE)")
-    if not force and target.exists() and _bytes_of(target) != text:
-        raise InputError(f"{target}: exists and holds something else (edited by hand, or another "
-                         f"file); pass --force to replace it, or -o another file")
+    if not force:
+        _refuse_other(target, text, "pass --force to replace it, or -o another file")
     art.write_bytes(target, text)
     return target
 
 
-def _bytes_of(target: Path) -> bytes:
+def _refuse_other(target: Path, text: bytes, way_out: str) -> None:
+    """InputError where ``target`` exists and does not hold exactly ``text`` (or cannot be
+    read): a file that writing ``text`` would lose."""
+    if not target.exists():
+        return
     try:
-        return target.read_bytes()
+        same = target.read_bytes() == text
     except OSError as exc:
         raise InputError(f"{target}: exists and cannot be read ({exc.strerror or exc}); "
                          f"-o another file") from None
+    if not same:
+        raise InputError(f"{target}: exists and holds something else (edited by hand, or another "
+                         f"file); {way_out}")
 
 
 def _layout_bytes(family: str, dim: int, seed: int) -> bytes:
@@ -220,10 +226,10 @@ def write_suite(folder: Path, members=SUITE, force: bool = False) -> list[Path]:
     folder = Path(folder)
     targets = [(family, dim, seed, folder / f"{family}{dim}d-s{seed}.yaml")
                for family, dim, seed in members]
-    if not force:
+    if not force:  # every target first: nothing is written where one would be refused
         for family, dim, seed, target in targets:
-            if target.exists() and (target.is_dir()
-                                    or _bytes_of(target) != _layout_bytes(family, dim, seed)):
-                raise InputError(f"{target}: exists and holds something else; pass --force "
-                                 f"to replace the suite's files, or write it into another folder")
+            if target.is_dir():
+                raise InputError(f"{target}: is a folder; write the suite into another folder")
+            _refuse_other(target, _layout_bytes(family, dim, seed),
+                          "pass --force to replace the suite's files, or write it into another folder")
     return [write_layout(family, dim, seed, target, force) for family, dim, seed, target in targets]

@@ -58,23 +58,14 @@ def _resolved(doc: dict) -> dict:
                if f.name not in ("env", "seed", "raw")}}
 
 
-def _flat(doc, prefix=""):
-    out = {}
-    for k, v in (doc.items() if isinstance(doc, dict) else ()):
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flat(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
 def _changes(old: dict, new: dict) -> list[str]:
+    from .diff import flatten  # `pipeline diff`'s params, dotted the same way
+
     """``key: old -> new`` for each value the new params file sets otherwise (a key only one of
     them names: ``(unset)``)."""
     ra, rb = _resolved(old), _resolved(new)
     if ra is old or rb is new:  # one does not parse: both as written
         ra, rb = old, new
-    a, b = _flat(ra), _flat(rb)
+    a, b = flatten(ra), flatten(rb)
     return [f"{k}: {a.get(k, '(unset)')} -> {b.get(k, '(unset)')}"
             for k in sorted(set(a) | set(b)) if a.get(k, "(unset)") != b.get(k, "(unset)")]
