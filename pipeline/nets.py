@@ -345,6 +345,7 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=
     trainings = ([(cfg.seed, np.flatnonzero(expert >= 0)),
                   (cfg.seed + SHARED_SEED_OFFSET, np.flatnonzero(expert < 0))] if split
                  else [(cfg.seed, np.arange(k))])
+    constant = constant_networks(cfg, m)
     init = torch.empty(k, sum(math.prod(sh[1:]) for sh in _shapes(sizes)))
     stream = np.zeros(k, dtype=np.int64)
     gens = []
@@ -362,7 +363,7 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=
         # a network that was constant in that model (all zero: no gradient reaches its hidden
         # layers) and is not now starts from its own initial weights instead (its epoch 0,
         # reported as a warm start's is, is then those initial weights)
-        revive = (init == 0).all(dim=1) & ~torch.as_tensor(constant_networks(cfg, m))
+        revive = (init == 0).all(dim=1) & ~torch.as_tensor(constant)
         init[revive] = cold[revive]
         if assign_init is None and k_exp > 1:  # each pair to the warm expert that fits it best
             own = expert >= 0
@@ -378,7 +379,7 @@ def _groups(x_train, y_train, cfg, assign_init, init_flat, routes, judged_alone=
     elif k_exp > 1:
         units += [np.flatnonzero(expert == j) for j in range(k_exp)]
     single = expert < 0 if k_exp > 1 else np.ones(k, dtype=bool)  # (a plain regression: all)
-    units += [np.array([i]) for i in np.flatnonzero(single & ~constant_networks(cfg, m))]
+    units += [np.array([i]) for i in np.flatnonzero(single & ~constant)]
     trained = sum(map(len, units))  # the constant networks train in no group
     bins = [[] for _ in range(GROUPS if trained >= SPLIT_MIN_NETWORKS else 1)]
     for u in sorted(units, key=lambda u: (-len(u), u[0])):  # largest first, into the emptier bin
