@@ -257,7 +257,6 @@ def recall(model_dir, start, goal, as_json, repair, full_depth, no_stitch):
     not run (--full-depth runs them all).  Where no expert's candidate (nor a mix of
     them) is clear, the query is split at an expert's midpoint and each half recalled as a
     query of its own, one level shallower (--no-stitch: not)."""
-    import numpy as np
 
     from .recall import load_model
 
@@ -266,15 +265,10 @@ def recall(model_dir, start, goal, as_json, repair, full_depth, no_stitch):
     rel, now, warning = _workspace_env(model)  # params.yaml's environment, where it differs
     if warning:
         click.echo(f"recall: warning: {warning}", err=True)
-    path, verified = model.recall_checked(s, g, adaptive=not full_depth, stitch=not no_stitch)
-    env = model.env
-    if now is not None:  # the file as it is now is the world the path must be clear in
-        env = now
-        for name, p in (("start", s), ("goal", g)):
-            if not now.free(np.asarray([p], dtype=float), inflated=False)[0]:
-                raise InputError(f"--{name} {p} lies inside an obstacle of {rel}, or outside "
-                                 f"its bounds, as the file is now")
-        verified = _free_in(now, path)
+    # the file as it is now (where it differs from the model's) is the world the path must be clear in
+    path, verified = model.recall_checked(s, g, adaptive=not full_depth, stitch=not no_stitch,
+                                          env=now, where=f"{rel} as the file is now")
+    env = model.env if now is None else now
     how = "network" if verified else "none"
     if not verified and repair:
         path, how = _repair_one(model, path, env)
@@ -323,15 +317,6 @@ def _workspace_env(model):
     return rel, env, (f"{theirs} ('{model.env.name}' {model.env.hash[:8]}, the file now "
                       f"{env.hash[:8]}): the path is checked against the file as it is; "
                       f"`pipeline run all` trains a model for it")
-
-
-def _free_in(env, path) -> bool:
-    """The path, exactly checked against ``env``'s real obstacles and bounds."""
-    import numpy as np
-
-    from .fastpath import Obstacles
-
-    return bool(Obstacles(env).paths_free(np.asarray(path, dtype=np.float64)[None])[0])
 
 
 def _repair_one(model, path, env=None):

@@ -335,9 +335,18 @@ class Model:
         return self.plan_one(start, goal, adaptive=False, stitch=False)[0]
 
     # -- checked entry point for users -----------------------------------
-    def recall_checked(self, start, goal, adaptive: bool = True, stitch: bool = True):
+    def recall_checked(self, start, goal, adaptive: bool = True, stitch: bool = True,
+                       env=None, where: str | None = None):
         """(path, verified) for one query, after checking the endpoints against bounds and
-        obstacles (:meth:`plan_one`; ``adaptive``, ``stitch`` as in :meth:`plan`)."""
+        obstacles (:meth:`plan_one`; ``adaptive``, ``stitch`` as in :meth:`plan`).
+
+        ``env``: the world the path must be clear in where it is not the model's own (its
+        environment file edited since the training; the model's dimension), named
+        ``where`` in messages: the endpoints are checked against it, and so is the path,
+        which the networks recall as ever."""
+        world = self.env if env is None else env
+        low, high = ((self.low, self.high) if world is None else
+                     (np.asarray(world.bounds.low, float), np.asarray(world.bounds.high, float)))
         s = np.asarray(start, dtype=float)
         g = np.asarray(goal, dtype=float)
         for name, p in (("start", s), ("goal", g)):
@@ -345,15 +354,20 @@ class Model:
                 raise InputError(f"--{name}: expected {self.dim} coordinates, got {p.size}")
             if not np.all(np.isfinite(p)):
                 raise InputError(f"--{name}: coordinates must be finite numbers")
-            if np.any(p < self.low) or np.any(p > self.high):
+            if np.any(p < low) or np.any(p > high):
                 raise InputError(f"--{name} {p.tolist()} lies outside the bounds "
-                                 f"{self.low.tolist()} .. {self.high.tolist()}")
-        if self.env is not None:
+                                 f"{low.tolist()} .. {high.tolist()}"
+                                 + (f" of {where}" if env is not None and where else ""))
+        if world is not None:
+            name_it = where if env is not None and where else f"environment '{world.name}'"
             for name, p in (("start", s), ("goal", g)):
-                if not self.env.free(p[None], inflated=False)[0]:
-                    raise InputError(f"--{name} {p.tolist()} lies inside an obstacle of "
-                                     f"environment '{self.env.name}'")
+                if not world.free(p[None], inflated=False)[0]:
+                    raise InputError(f"--{name} {p.tolist()} lies inside an obstacle of {name_it}")
         path, ok = self.plan_one(s, g, adaptive, stitch)
+        if env is not None:
+            from .fastpath import Obstacles
+
+            ok = bool(Obstacles(env).paths_free(path.astype(np.float64)[None])[0])
         return path.astype(float), ok
 
 

@@ -224,6 +224,19 @@ def test_recall_checks_the_path_against_an_environment_edited_since_training(fin
     inside = ws2d.cli("recall", "--start", "0.35,0.8", "--goal", "0.8,-0.8")  # in the new wall only
     assert inside.returncode == 2 and "inside an obstacle of" in inside.stderr
     assert inside.stderr.index("warning") < inside.stderr.index("error")  # said first
+    # the first box removed since the training: a start inside it is a fair query now, and its
+    # answer is judged in the file's world (where only the remaining obstacles count)
+    doc["obstacles"] = doc["obstacles"][1:-1]
+    ws2d.file(rel).write_text(yaml.safe_dump(doc, sort_keys=False))
+    freed = ws2d.cli("recall", "--start", "-0.2,-0.2", "--goal", "0.8,-0.8", "--json")
+    assert freed.returncode in (0, 1) and "inside an obstacle" not in freed.stderr, freed.stderr
+    got = json.loads(freed.stdout)
+    from pipeline.env import load_env
+    from pipeline.fastpath import Obstacles
+
+    clear = bool(Obstacles(load_env(ws2d.file(rel))).paths_free(np.asarray([got["path"]]))[0])
+    assert got["environment_changed"] is True and got["verified"] is clear
+    assert freed.returncode == (0 if clear else 1)
     ws2d.file(rel).write_text("obstacles: [[[\n")  # a file that does not load: the model's stands
     broken = ws2d.cli(*query)
     assert "does not load" in broken.stderr and "model's own environment" in broken.stderr
