@@ -48,47 +48,24 @@ def _inputs(ws: Path, base: Path):
     from pipeline import artifacts as art
     from pipeline import paths
     from pipeline.env import load_env
-    from pipeline.nets import TrainConfig
     from pipeline.params import load_params
-    from pipeline.seeds import derive_seed
-    from pipeline.training import (MidpointData, constant_nodes, first_routes, normalise,
-                                   normalise_inputs, offset_targets, route_clusters,
-                                   route_tables, split_pairs)
-    from stages.train import previous_weights
+    from stages.train import previous_weights, train_inputs
 
     params = load_params(ws / "params.yaml")
     env = load_env(ws / params.env)
     table, meta = art.read_table(ws / paths.MIDPOINTS, "midpoints", env)
-    depth, tp = int(meta["extra"]["depth"]), params.train
-    data = MidpointData(table, env.dimension)
-    train_ids, val_ids, _ = split_pairs(data.pair_ids, tp.n_test, tp.val_fraction, params.seed)
-    xn = normalise_inputs(data.x, env)
-    tr, va = data.rows(train_ids), data.rows(val_ids)
-    yo, scale = offset_targets(xn, normalise(data.y, env), tr)
-    cfg = TrainConfig(hidden_layers=tp.hidden_layers, hidden_units=tp.hidden_units,
-                      batch_size=tp.batch_size, lr=tp.lr, max_epochs=tp.max_epochs,
-                      patience=tp.patience, lr_decay=tp.lr_decay,
-                      seed=derive_seed(params.seed, "train"), experts=tp.experts,
-                      expert_nodes=2**min(tp.expert_levels, depth) - 1,
-                      constant=constant_nodes(xn, normalise(data.y, env), tr))
-    init = route_clusters(xn[:, tr], yo[:, tr], tp.experts, derive_seed(params.seed, "experts"))
-    routes = val_routes = None
-    if tp.experts > 1 and data.alt_x.shape[0]:
-        xr, yr, vr = route_tables(data, env, scale)
-        pick = first_routes(yr, vr, init, tr, tp.experts)
-        routes = (xr[:, :, tr], yr[:, :, tr], vr[:, tr], pick[:, tr])
-        val_routes = (xr[:, :, va], yr[:, :, va], vr[:, va])
+    inp = train_inputs(params, env, table, int(meta["extra"]["depth"]))
+    cfg = inp.cfg
     here = Path.cwd()
     os.chdir(base)  # previous_weights reads the base run's cache through its dvc.lock
     try:
-        warm = previous_weights(Path("."), cfg, data.k, xn.shape[2], yo.shape[2])
+        warm = previous_weights(Path("."), cfg, inp.data.k, inp.xn.shape[2], inp.yo.shape[2])
     finally:
         os.chdir(here)
     if warm is None:
         raise SystemExit("the base model has another shape than the edited dataset's networks")
-    arrays = (xn[:, tr], yo[:, tr], xn[:, va], yo[:, va])
-    route_pairs = int(data.alt_valid.any(axis=0).sum())
-    return arrays, cfg, init, routes, val_routes, warm[0], tp, route_pairs, warm[3]
+    return (inp.arrays, cfg, inp.init, inp.routes, inp.val_routes, warm[0], params.train,
+            inp.route_pairs, warm[3])
 
 
 def _curve(curves: dict, info: dict) -> np.ndarray:

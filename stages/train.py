@@ -170,10 +170,35 @@ def fit_further(model, curves, info, share, tp, cfg, env, depth, scale, starts, 
     return model, curves, info, share
 
 
-def run_train(params: Params, root: Path = Path(".")) -> dict:
-    env = load_env(root / params.env)
-    table, meta = art.read_table(root / paths.MIDPOINTS, "midpoints", env)
-    depth = int(meta["extra"]["depth"])
+@dataclasses.dataclass
+class TrainInputs:
+    """What the train stage trains on (:func:`train_inputs`): the pairs' split, the
+    normalised inputs and offset targets of every network, the schedule, the experts'
+    initial routes and the pairs' other valid routes (also bench/warm_schedules.py's)."""
+
+    data: MidpointData
+    train_ids: np.ndarray
+    val_ids: np.ndarray
+    test_ids: np.ndarray
+    tr: np.ndarray  # the rows of the training and validation pairs
+    va: np.ndarray
+    xn: np.ndarray  # (M, N, 2 dim) normalised inputs
+    yo: np.ndarray  # (M, N, dim) offset targets, in units of scale
+    scale: np.ndarray
+    cfg: TrainConfig
+    init: np.ndarray
+    routes: tuple | None
+    val_routes: tuple | None
+    route_pairs: int  # pairs with another valid route
+
+    @property
+    def arrays(self):
+        """train_batched's (x_train, y_train, x_val, y_val)."""
+        return (self.xn[:, self.tr], self.yo[:, self.tr], self.xn[:, self.va], self.yo[:, self.va])
+
+
+def train_inputs(params: Params, env, table, depth: int) -> TrainInputs:
+    """The train stage's inputs from the midpoints table (of this depth) and params."""
     tp = params.train
     data = MidpointData(table, env.dimension)
     n_pairs = len(data.pair_ids)
@@ -187,19 +212,14 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
                           f"{len(train_ids)} training pairs; lower it")
     xn = normalise_inputs(data.x, env)
     tr, va = data.rows(train_ids), data.rows(val_ids)
-    yo, scale = offset_targets(xn, normalise(data.y, env), tr)
+    yn = normalise(data.y, env)
+    yo, scale = offset_targets(xn, yn, tr)
     cfg = TrainConfig(hidden_layers=tp.hidden_layers, hidden_units=tp.hidden_units,
                       batch_size=tp.batch_size, lr=tp.lr, max_epochs=tp.max_epochs,
                       patience=tp.patience, lr_decay=tp.lr_decay,
                       seed=derive_seed(params.seed, "train"), experts=tp.experts,
                       expert_nodes=2**min(tp.expert_levels, depth) - 1,
-                      constant=constant_nodes(xn, normalise(data.y, env), tr))
-    threads = params.resources.workers  # the experts and the shared networks side by side
-    warm = None
-    if tp.reuse == "warm" and not reuse.forced():
-        warm = previous_weights(root, cfg, data.k, xn.shape[2], yo.shape[2])
-    warm_cfg = dataclasses.replace(cfg, patience=tp.warm_patience, patience_on_mean=True,
-                                   lr=tp.warm_lr, max_epochs=tp.warm_epochs)
+                      constant=constant_nodes(xn, yn, tr))
     routes = val_routes = None
     # pairs with another valid route: with any, the experts learn every pair on its nearest
     route_pairs = int(data.alt_valid.any(axis=0).sum())  # (0, n) without any: 0
@@ -209,14 +229,33 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         pick = first_routes(yr, vr, init, tr, tp.experts)  # a warm start re-picks from its model
         routes = (xr[:, :, tr], yr[:, :, tr], vr[:, tr], pick[:, tr])
         val_routes = (xr[:, :, va], yr[:, :, va], vr[:, va])
+    return TrainInputs(data, train_ids, val_ids, test_ids, tr, va, xn, yo, scale, cfg, init,
+                       routes, val_routes, route_pairs)
+
+
+def run_train(params: Params, root: Path = Path(".")) -> dict:
+    env = load_env(root / params.env)
+    table, meta = art.read_table(root / paths.MIDPOINTS, "midpoints", env)
+    depth = int(meta["extra"]["depth"])
+    tp = params.train
+    inp = train_inputs(params, env, table, depth)
+    data, xn, yo, scale, tr, va, cfg = inp.data, inp.xn, inp.yo, inp.scale, inp.tr, inp.va, inp.cfg
+    train_ids, val_ids, test_ids = inp.train_ids, inp.val_ids, inp.test_ids
+    routes, val_routes, route_pairs = inp.routes, inp.val_routes, inp.route_pairs
+    n_pairs = len(data.pair_ids)
+    threads = params.resources.workers  # the experts and the shared networks side by side
+    warm = None
+    if tp.reuse == "warm" and not reuse.forced():
+        warm = previous_weights(root, cfg, data.k, xn.shape[2], yo.shape[2])
+    warm_cfg = dataclasses.replace(cfg, patience=tp.warm_patience, patience_on_mean=True,
+                                   lr=tp.warm_lr, max_epochs=tp.warm_epochs)
     if warm is None:
-        model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], cfg, init,
-                                            routes=routes, val_routes=val_routes, threads=threads)
+        model, curves, info = train_batched(*inp.arrays, cfg, inp.init, routes=routes,
+                                            val_routes=val_routes, threads=threads)
     else:  # a short schedule from the previous weights: warm_lr decaying over warm_epochs
         flat, warm_md5 = warm[:2]
-        model, curves, info = train_batched(xn[:, tr], yo[:, tr], xn[:, va], yo[:, va], warm_cfg,
-                                            init_flat=flat, routes=routes, val_routes=val_routes,
-                                            threads=threads)
+        model, curves, info = train_batched(*inp.arrays, warm_cfg, init_flat=flat, routes=routes,
+                                            val_routes=val_routes, threads=threads)
         info["warm_start"] = {"derived_from": {"path": paths.MODEL_DIR, "md5": warm_md5},
                               "epochs": tp.warm_epochs, "patience": tp.warm_patience,
                               "lr": tp.warm_lr,
@@ -226,7 +265,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     train_share = clear_share(model, cfg, env, depth, scale, starts[tr], goals[tr])
     model, curves, info, train_share = fit_further(
         model, curves, info, train_share, tp, cfg, env, depth, scale, starts, goals, tr,
-        (xn[:, tr], yo[:, tr], xn[:, va], yo[:, va]), routes, val_routes, threads)
+        inp.arrays, routes, val_routes, threads)
     plot = None
     try:
         plot = CurvesPlot(curves, model.k, info.get("constant_networks", ()))  # beside the gate's training
