@@ -1,7 +1,7 @@
 """Warm-start schedules after an obstacle edit, against the cold start on the same data.
 
     python bench/warm_schedules.py [--edit moved] [--pairs 10000] [--workdir DIR]
-                                   [--schedules 30:0.002 75:0.004 ...]
+                                   [--schedules 30:0.002 75:0.004 ...] [--cold-seeds N]
 
 The base run and the edits are bench/obstacle_edit.py's (``--workdir DIR`` shares its kept
 base run: the same pairs and code reuse it).  A copy of the base gets the edit and runs
@@ -11,7 +11,9 @@ the cold start (the default schedule, from scratch) and each warm schedule EPOCH
 the base model's weights, as ``train.reuse: warm`` trains them (``warm_patience`` as in
 params.yaml).  One row per schedule: epochs run, seconds, the validation loss at the start
 and the end (the mean over networks of each one's best so far), and the first epoch at
-which it reaches the cold start's final loss.  The last line is the rows as JSON.
+which it reaches the cold start's final loss.  ``--cold-seeds N``: N more cold starts with
+other seeds, the spread that a warm start's miss is to be read against.  The last line is
+the rows as JSON.
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 import obstacle_edit as oe  # noqa: E402
+
+
+COLD_SEED_STEP = 1000  # the networks' seeds are cfg.seed + 0, 1, 2: another cold start's are apart
 
 
 def _schedule(text: str) -> tuple[int, float]:
@@ -76,7 +81,7 @@ def _curve(curves: dict, info: dict) -> np.ndarray:
     return np.minimum.accumulate(np.vstack([first, val]), axis=0).mean(axis=1)
 
 
-def measure(ws: Path, base: Path, schedules, threads: int = 2) -> dict:
+def measure(ws: Path, base: Path, schedules, threads: int = 2, cold_seeds: int = 0) -> dict:
     from pipeline.nets import train_batched
 
     arrays, cfg, init, routes, val_routes, flat, tp, now, before = _inputs(ws, base)
@@ -87,6 +92,15 @@ def measure(ws: Path, base: Path, schedules, threads: int = 2) -> dict:
     rows["cold"] = {"epochs": info["epochs_run"], "lr": cfg.lr, "seconds": round(info["train_seconds"], 2),
                     "start_val": None, "final_val": round(float(cold[-1]), 6),
                     "epoch_to_cold_final": oe._reach(cold, cold[-1])}
+    for i in range(1, cold_seeds + 1):  # how far apart cold starts land: the noise floor
+        ccfg = dataclasses.replace(cfg, seed=cfg.seed + COLD_SEED_STEP * i)
+        model, curves, info = train_batched(*arrays, ccfg, init, routes=routes,
+                                            val_routes=val_routes, threads=threads)
+        c = _curve(curves, info)
+        rows[f"cold, seed +{COLD_SEED_STEP * i}"] = {
+            "epochs": info["epochs_run"], "lr": cfg.lr, "seconds": round(info["train_seconds"], 2),
+            "start_val": None, "final_val": round(float(c[-1]), 6),
+            "epoch_to_cold_final": oe._reach(c, cold[-1])}
     for epochs, lr in schedules:
         wcfg = dataclasses.replace(cfg, patience=tp.warm_patience, patience_on_mean=True, lr=lr,
                                    max_epochs=epochs)
@@ -108,6 +122,9 @@ def main() -> None:
     ap.add_argument("--workdir", default=None, help="bench/obstacle_edit.py's kept base run")
     ap.add_argument("--schedules", nargs="+", type=_schedule,
                     default=[(30, 0.002), (75, 0.002), (75, 0.004), (75, 0.006)])
+    ap.add_argument("--cold-seeds", type=int, default=0,
+                    help="this many more cold starts, each with other initial weights and batch "
+                         "order: how far apart cold starts land (the noise a warm start is judged in)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(args.workdir).resolve() if args.workdir else Path(tmp)
@@ -119,7 +136,7 @@ def main() -> None:
         oe._edit(ws, args.edit)
         print(f"edit {args.edit}: incremental run ...", file=sys.stderr, flush=True)
         oe._cli(ws, "run", "all")
-        result = measure(ws, base, args.schedules)
+        result = measure(ws, base, args.schedules, cold_seeds=args.cold_seeds)
         shutil.rmtree(ws, ignore_errors=True)
     rp = result["route_pairs"]
     print(f"{args.edit}, {args.pairs:,} pairs: pairs with another valid route {rp['base']} in the "
