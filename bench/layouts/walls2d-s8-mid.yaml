@@ -1,0 +1,26 @@
+# `pipeline layout walls --dim 2 --seed 8` with the start and goal regions moved to the middle of opposite faces: x in the first and the last fifth of the bounds, every other axis in [-0.2, 0.2]
+name: walls2d-s8-mid
+dimension: 2
+bounds:
+  low: [-1.0, -1.0]
+  high: [1.0, 1.0]
+start_region:
+  low: [-1.0, -0.2]
+  high: [-0.6, 0.2]
+goal_region:
+  low: [0.6, -0.2]
+  high: [1.0, 0.2]
+inflation: 0.05
+obstacles:
+- box:
+    low: [-0.3454, -1.0]
+    high: [-0.2342, -0.1344]
+- box:
+    low: [-0.3454, 0.3746]
+    high: [-0.2342, 1.0]
+- box:
+    low: [0.3174, -1.0]
+    high: [0.3884, -0.0976]
+- box:
+    low: [0.3174, 0.4068]
+    high: [0.3884, 1.0]
