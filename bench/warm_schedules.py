@@ -85,33 +85,28 @@ def measure(ws: Path, base: Path, schedules, threads: int = 2, cold_seeds: int =
     from pipeline.nets import train_batched
 
     arrays, cfg, init, routes, val_routes, flat, tp, now, before = _inputs(ws, base)
-    rows = {}
-    model, curves, info = train_batched(*arrays, cfg, init, routes=routes, val_routes=val_routes,
-                                        threads=threads)
-    cold = _curve(curves, info)
-    rows["cold"] = {"epochs": info["epochs_run"], "lr": cfg.lr, "seconds": round(info["train_seconds"], 2),
-                    "start_val": None, "final_val": round(float(cold[-1]), 6),
-                    "epoch_to_cold_final": oe._reach(cold, cold[-1])}
+    rows, target = {}, None
+
+    def train(name, run_cfg, warm):
+        nonlocal target
+        kw = {"init_flat": flat} if warm else {"assign_init": init}
+        _, curves, info = train_batched(*arrays, run_cfg, routes=routes, val_routes=val_routes,
+                                        threads=threads, **kw)
+        c = _curve(curves, info)
+        target = c[-1] if target is None else target  # the first row: the default cold start
+        rows[name] = {"epochs": info["epochs_run"], "lr": run_cfg.lr,
+                      "seconds": round(info["train_seconds"], 2),
+                      "start_val": round(float(c[0]), 6) if warm else None,
+                      "final_val": round(float(c[-1]), 6),
+                      "epoch_to_cold_final": oe._reach(c, target)}
+
+    train("cold", cfg, False)
     for i in range(1, cold_seeds + 1):  # how far apart cold starts land: the noise floor
-        ccfg = dataclasses.replace(cfg, seed=cfg.seed + COLD_SEED_STEP * i)
-        model, curves, info = train_batched(*arrays, ccfg, init, routes=routes,
-                                            val_routes=val_routes, threads=threads)
-        c = _curve(curves, info)
-        rows[f"cold, seed +{COLD_SEED_STEP * i}"] = {
-            "epochs": info["epochs_run"], "lr": cfg.lr, "seconds": round(info["train_seconds"], 2),
-            "start_val": None, "final_val": round(float(c[-1]), 6),
-            "epoch_to_cold_final": oe._reach(c, cold[-1])}
+        train(f"cold, seed +{COLD_SEED_STEP * i}",
+              dataclasses.replace(cfg, seed=cfg.seed + COLD_SEED_STEP * i), False)
     for epochs, lr in schedules:
-        wcfg = dataclasses.replace(cfg, patience=tp.warm_patience, patience_on_mean=True, lr=lr,
-                                   max_epochs=epochs)
-        model, curves, info = train_batched(*arrays, wcfg, init_flat=flat, routes=routes,
-                                            val_routes=val_routes, threads=threads)
-        c = _curve(curves, info)
-        rows[f"warm {epochs}:{lr:g}"] = {"epochs": info["epochs_run"], "lr": lr,
-                                         "seconds": round(info["train_seconds"], 2),
-                                         "start_val": round(float(c[0]), 6),
-                                         "final_val": round(float(c[-1]), 6),
-                                         "epoch_to_cold_final": oe._reach(c, cold[-1])}
+        train(f"warm {epochs}:{lr:g}", dataclasses.replace(
+            cfg, patience=tp.warm_patience, patience_on_mean=True, lr=lr, max_epochs=epochs), True)
     return {"route_pairs": {"base": before, "edited": now}, "rows": rows}
 
 
