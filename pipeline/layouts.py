@@ -191,12 +191,19 @@ def write_layout(family: str, dim: int, seed: int, target: Path, force: bool = F
 
     text = _layout_bytes(family, dim, seed)
     target = Path(target)
-    if target.is_dir():
-        raise InputError(f"{target}: is a folder; name the environment file to write (-o FILE)")
-    if not force:
-        _refuse_other(target, text, "pass --force to replace it, or -o another file")
+    _check_target(target, text, force, "name the environment file to write (-o FILE)",
+                  "pass --force to replace it, or -o another file")
     art.write_bytes(target, text)
     return target
+
+
+def _check_target(target: Path, text: bytes, force: bool, if_dir: str, way_out: str) -> None:
+    """InputError where ``target`` is a folder, or (without ``force``) a file that writing
+    ``text`` would lose (:func:`_refuse_other`)."""
+    if target.is_dir():
+        raise InputError(f"{target}: is a folder; {if_dir}")
+    if not force:
+        _refuse_other(target, text, way_out)
 
 
 def _refuse_other(target: Path, text: bytes, way_out: str) -> None:
@@ -223,13 +230,14 @@ def write_suite(folder: Path, members=SUITE, force: bool = False) -> list[Path]:
     """Write every layout of the suite into ``folder``; return their paths.  Nothing is
     written where any of them would replace a file that holds something else (without
     ``force``)."""
+    from . import artifacts as art
+
     folder = Path(folder)
-    targets = [(family, dim, seed, folder / f"{family}{dim}d-s{seed}.yaml")
-               for family, dim, seed in members]
-    if not force:  # every target first: nothing is written where one would be refused
-        for family, dim, seed, target in targets:
-            if target.is_dir():
-                raise InputError(f"{target}: is a folder; write the suite into another folder")
-            _refuse_other(target, _layout_bytes(family, dim, seed),
-                          "pass --force to replace the suite's files, or write it into another folder")
-    return [write_layout(family, dim, seed, target, force) for family, dim, seed, target in targets]
+    files = [(folder / f"{family}{dim}d-s{seed}.yaml", _layout_bytes(family, dim, seed))
+             for family, dim, seed in members]  # each layout generated once
+    for target, text in files:  # every target first: nothing is written where one is refused
+        _check_target(target, text, force, "write the suite into another folder",
+                      "pass --force to replace the suite's files, or write it into another folder")
+    for target, text in files:
+        art.write_bytes(target, text)
+    return [target for target, _ in files]
