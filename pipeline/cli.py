@@ -257,7 +257,6 @@ def recall(model_dir, start, goal, as_json, repair, full_depth, no_stitch):
     not run (--full-depth runs them all).  Where no expert's candidate (nor a mix of
     them) is clear, the query is split at an expert's midpoint and each half recalled as a
     query of its own, one level shallower (--no-stitch: not)."""
-
     from .recall import load_model
 
     model = load_model(Path(model_dir))

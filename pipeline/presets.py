@@ -59,10 +59,10 @@ def _resolved(doc: dict) -> dict:
 
 
 def _changes(old: dict, new: dict) -> list[str]:
-    from .diff import flatten  # `pipeline diff`'s params, dotted the same way
-
     """``key: old -> new`` for each value the new params file sets otherwise (a key only one of
     them names: ``(unset)``)."""
+    from .diff import flatten  # `pipeline diff`'s params, dotted the same way
+
     ra, rb = _resolved(old), _resolved(new)
     if ra is old or rb is new:  # one does not parse: both as written
         ra, rb = old, new
