@@ -94,11 +94,10 @@ def decide(root: Path, results=()) -> Growth | None:
 
     limit = depth_limit(root, float(share), target)
     if limit:  # not the networks: the depth's points, which more pairs or width do not move
-        key, old = (("sample.n_pairs", n) if cap > n else ("train.hidden_units", width))
-        return Growth(old=old, new=old, share=float(share), target=target,
-                      cap=cap if cap > n else width_cap, blocked=limit, key=key,
-                      cap_key="run.max_pairs" if cap > n else "run.max_hidden_units",
-                      depth_limited=True)
+        key, old, top, cap_key = (("sample.n_pairs", n, cap, "run.max_pairs") if cap > n else
+                                  ("train.hidden_units", width, width_cap, "run.max_hidden_units"))
+        return Growth(old=old, new=old, share=float(share), target=target, cap=top,
+                      blocked=limit, key=key, cap_key=cap_key, depth_limited=True)
     if cap <= n:  # the pairs at their cap: the networks are too small for this layout
         return Growth(old=width, new=min(width_cap, 2 * width), share=float(share),
                       target=target, cap=width_cap, key="train.hidden_units",

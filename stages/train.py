@@ -249,12 +249,13 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
         warm = previous_weights(root, cfg, data.k, xn.shape[2], yo.shape[2])
     warm_cfg = dataclasses.replace(cfg, patience=tp.warm_patience, patience_on_mean=True,
                                    lr=tp.warm_lr, max_epochs=tp.warm_epochs)
+    arrays = inp.arrays  # built once: the training and fit_further's rounds share them
     if warm is None:
-        model, curves, info = train_batched(*inp.arrays, cfg, inp.init, routes=routes,
+        model, curves, info = train_batched(*arrays, cfg, inp.init, routes=routes,
                                             val_routes=val_routes, threads=threads)
     else:  # a short schedule from the previous weights: warm_lr decaying over warm_epochs
         flat, warm_md5 = warm[:2]
-        model, curves, info = train_batched(*inp.arrays, warm_cfg, init_flat=flat, routes=routes,
+        model, curves, info = train_batched(*arrays, warm_cfg, init_flat=flat, routes=routes,
                                             val_routes=val_routes, threads=threads)
         info["warm_start"] = {"derived_from": {"path": paths.MODEL_DIR, "md5": warm_md5},
                               "epochs": tp.warm_epochs, "patience": tp.warm_patience,
@@ -265,7 +266,7 @@ def run_train(params: Params, root: Path = Path(".")) -> dict:
     train_share = clear_share(model, cfg, env, depth, scale, starts[tr], goals[tr])
     model, curves, info, train_share = fit_further(
         model, curves, info, train_share, tp, cfg, env, depth, scale, starts, goals, tr,
-        inp.arrays, routes, val_routes, threads)
+        arrays, routes, val_routes, threads)
     plot = None
     try:
         plot = CurvesPlot(curves, model.k, info.get("constant_networks", ()))  # beside the gate's training

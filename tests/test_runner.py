@@ -154,7 +154,8 @@ def test_diff_of_params_metrics_and_two_files(finished, tmp_path):
     for spec in ("run:99", "run:0", "nosuchrev"):  # bad command-line input: exit 2
         bad = ws2d.cli("diff", spec)
         assert bad.returncode == 2 and "Traceback" not in bad.stderr, (spec, bad.stderr)
-    assert "no recorded run 'run:99'" in ws2d.cli("diff", "run:99").stderr
+        if spec == "run:99":
+            assert "no recorded run 'run:99'" in bad.stderr
     # a run that fails after some stages ran is a version of its own: dvc.lock holds them
     hist = sorted(ws2d.file(".pipeline/history").glob("*.lock"))
     params["filter"]["max_std"] = 2.5
