@@ -20,8 +20,10 @@ venv: $(STAMP)
 run: $(STAMP)
 	$(BIN)/pipeline run all
 
+# two test processes (pytest-xdist): a test mostly waits on the pipeline's subprocesses,
+# so one process left a core idle (measured: 814 s in one process, 567 s in two)
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2
 
 bench: $(STAMP)
 	$(BIN)/python bench/plan_throughput.py
