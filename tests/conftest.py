@@ -108,6 +108,25 @@ def wait_for(pred, timeout: float = 120, step: float = 0.02) -> bool:
     return False
 
 
+def procs_in(path: Path, *needles: bytes) -> list[int]:
+    """Processes (other than us, not exited) whose working directory is inside ``path`` and
+    whose command line holds every one of ``needles``: this workspace's runner, stages,
+    workers and launchers, never another test's (the suite runs in two processes)."""
+    found, me = [], os.getpid()
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit() and int(d.name) != me:
+            try:
+                cwd = os.readlink(d / "cwd")
+                state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
+                cmd = (d / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if (state != "Z" and (cwd == str(path) or cwd.startswith(str(path) + "/"))
+                    and all(n in cmd for n in needles)):
+                found.append(int(d.name))
+    return found
+
+
 def make_workspace(tmp_path: Path, kernels: bool = True) -> Workspace:
     """A fresh copy of the project in ``tmp_path/ws``.  With ``kernels`` it also holds the
     numba kernels that a first run of the pipeline compiled (see :func:`finished_run`),

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import PIPELINE, TINY_2D, Workspace, make_workspace, wait_for
+from conftest import PIPELINE, TINY_2D, Workspace, make_workspace, procs_in, wait_for
 from pipeline import paths
 from pipeline.env import parse_env
 
@@ -99,21 +99,6 @@ def ws(done, tmp_path):
     return Workspace(dst)
 
 
-def _procs_in(path: Path) -> list[int]:
-    """Processes (other than us) whose working directory is inside ``path``: stages, workers."""
-    found, me = [], os.getpid()
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit() and int(d.name) != me:
-            try:
-                cwd = os.readlink(d / "cwd")
-                state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
-            except OSError:
-                continue
-            if state != "Z" and (cwd == str(path) or cwd.startswith(str(path) + "/")):
-                found.append(int(d.name))
-    return found
-
-
 def _chunks(ws) -> list[Path]:
     base = ws.file(".pipeline/partial/plan")
     return list(base.glob("*/chunk-*.parquet")) if base.is_dir() else []
@@ -132,17 +117,17 @@ def test_killing_the_runner_alone_ends_its_stage_and_workers_and_a_rerun_matches
     proc = subprocess.Popen([*PIPELINE, "run", "plan", "--single", "--force"], cwd=ws2d.path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert wait_for(lambda: len(_chunks(ws2d)) >= 4, timeout=120)
-    assert len(_procs_in(ws2d.path)) >= 3  # runner, stage, fork server, workers
+    assert len(procs_in(ws2d.path)) >= 3  # runner, stage, fork server, workers
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     if sig != signal.SIGKILL:  # the runner stopped its stage before exiting, and said so once
         assert proc.returncode == 128 + sig, err
         assert "Traceback" not in err and err.count("interrupted:") == 1, err
-        assert not _procs_in(ws2d.path), "the runner exited while its stage still ran"
+        assert not procs_in(ws2d.path), "the runner exited while its stage still ran"
     rerun = ws2d.cli("run", "plan", "--force")  # straight away: no race with a dying stage
     assert rerun.returncode == 0, rerun.stderr
     assert md5(ws2d.file(paths.PATHS_RAW)) == reference
-    assert wait_for(lambda: not _procs_in(ws2d.path), timeout=30), "orphans outlived the rerun"
+    assert wait_for(lambda: not procs_in(ws2d.path), timeout=30), "orphans outlived the rerun"
 
 
 def test_ctrl_c_during_a_long_plan_leaves_no_process_behind(ws2d):
@@ -154,7 +139,7 @@ def test_ctrl_c_during_a_long_plan_leaves_no_process_behind(ws2d):
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
-    assert not _procs_in(ws2d.path), "stage or worker processes outlived the runner"
+    assert not procs_in(ws2d.path), "stage or worker processes outlived the runner"
 
 
 def test_a_worker_dies_with_its_fork_server():
@@ -621,7 +606,7 @@ def test_resume_after_a_code_edit_never_mixes_work(tmp_path):
     assert wait_for(lambda: len(_chunks(ws)) >= 5, timeout=120)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert wait_for(lambda: not _procs_in(ws.path), timeout=30)
+    assert wait_for(lambda: not procs_in(ws.path), timeout=30)
     _edit_planning(ws)
     out = ws.cli("run", "plan", check=True)
     assert "resuming" not in out.stderr  # the old code's chunks are not this code's work

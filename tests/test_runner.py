@@ -12,7 +12,7 @@ import time
 
 import yaml
 
-from conftest import PIPELINE, TINY_2D, wait_for
+from conftest import PIPELINE, TINY_2D, procs_in, wait_for
 from pipeline import paths
 from pipeline.hashing import Hasher
 
@@ -342,10 +342,9 @@ def _toy_dag(ws, fail_a=False):
     ws.file("dvc.yaml").write_text(yaml.safe_dump(dvc, sort_keys=False))
 
 
-def _launchers_left(ws) -> list[str]:
-    out = subprocess.run(["pgrep", "-af", "pipeline.launch"], capture_output=True, text=True).stdout
-    return [line for line in out.splitlines() if "toy_" in line and str(ws.path) not in line
-            and "pgrep" not in line]
+def _launchers_left(ws, stage: bytes = b"toy_") -> list[int]:
+    """The interpreters started ahead (pipeline.launch) for this workspace's stages."""
+    return procs_in(ws.path, b"pipeline.launch", stage)
 
 
 def test_the_next_stage_imports_while_the_stage_before_it_runs(ws2d):
@@ -384,9 +383,7 @@ def test_ctrl_c_while_the_next_stage_waits_gives_one_line_and_no_traceback(ws2d)
     proc = subprocess.Popen([*PIPELINE, "run", "all"], cwd=ws2d.path, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     # b's interpreter is waiting once its module is imported: a's 2 s of work leave time
-    assert wait_for(lambda: any("toy_b" in line for line in subprocess.run(
-        ["pgrep", "-af", "pipeline.launch"], capture_output=True, text=True).stdout.splitlines()),
-        timeout=30)
+    assert wait_for(lambda: _launchers_left(ws2d, b"toy_b"), timeout=30)
     time.sleep(1.6)
     os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group
     out, err = proc.communicate(timeout=60)
@@ -459,9 +456,7 @@ def test_a_run_started_with_ctrl_c_ignored_keeps_ignoring_it_in_every_stage(ws2d
     proc = subprocess.Popen([*PIPELINE, "run", "all"], cwd=ws2d.path, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
-    assert wait_for(lambda: any("toy_b" in line for line in subprocess.run(
-        ["pgrep", "-af", "pipeline.launch"], capture_output=True, text=True).stdout.splitlines()),
-        timeout=30)
+    assert wait_for(lambda: _launchers_left(ws2d, b"toy_b"), timeout=30)
     time.sleep(1.6)
     os.killpg(proc.pid, signal.SIGINT)
     out, err = proc.communicate(timeout=60)
