@@ -26,6 +26,7 @@ from .errors import ArtifactError, InputError, PipelineError
 from .hashing import Hasher
 from .inputs import load_yaml, parse_yaml
 from .lockfile import _damaged, current_entry, parse_lock
+from .progress import fixed
 from .runner import HISTORY
 
 
@@ -285,8 +286,9 @@ def data_diff(old, new) -> str:
                    f"dropped {len(dropped)}{_ids(dropped)}")
     la, lb = _lengths(ta), _lengths(tb)
     if la is not None and lb is not None and len(la) and len(lb):
-        out.append("path length: mean {:.4f} -> {:.4f}, median {:.4f} -> {:.4f}, std {:.4f} -> {:.4f}"
-                   .format(la.mean(), lb.mean(), np.median(la), np.median(lb), la.std(), lb.std()))
+        out.append("path length: mean {} -> {}, median {} -> {}, std {} -> {}".format(
+            *(fixed(v, 4) for v in (la.mean(), lb.mean(), np.median(la), np.median(lb),
+                                    la.std(), lb.std()))))
     da, db = _dimension(ta), _dimension(tb)
     if da != db:
         out.append(f"dimension: {da} -> {db}; points are not compared across dimensions")
@@ -296,9 +298,19 @@ def data_diff(old, new) -> str:
         for k in sorted(set(na.tolist()) & set(nb.tolist())):
             ca, cb = ya[na == k].mean(axis=0), yb[nb == k].mean(axis=0)
             sa, sb = ya[na == k].std(axis=0).mean(), yb[nb == k].std(axis=0).mean()
-            out.append(f"N{k} midpoints: mean {np.round(ca, 4).tolist()} -> {np.round(cb, 4).tolist()}"
-                       f" (moved {np.linalg.norm(cb - ca):.4f}), spread {sa:.4f} -> {sb:.4f}")
+            out.append(f"N{k} midpoints: mean {_point(ca)} -> {_point(cb)}"
+                       f" (moved {fixed(np.linalg.norm(cb - ca), 4)}), spread {fixed(sa, 4)} -> "
+                       f"{fixed(sb, 4)}")
     return "\n".join(out)
+
+
+def _point(p) -> str:
+    """A point's coordinates with 4 decimals, more where its largest has fewer than 3
+    significant digits (:func:`pipeline.progress.fixed`)."""
+    import numpy as np
+
+    digits = len(fixed(np.abs(p).max(), 4).split(".")[1]) if len(p) else 4
+    return "[" + ", ".join(f"{v:.{digits}f}" for v in p) + "]"
 
 
 def _dimension(table) -> int | None:

@@ -25,6 +25,18 @@ def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def fixed(value: float, places: int) -> str:
+    """``value`` with ``places`` decimals, or as many more as keep 3 significant digits: an
+    environment in micrometres (lengths of 0.002) reads ``0.00233``, not ``0.002``, while
+    one in metres or millimetres reads as with ``places``."""
+    import math
+
+    v = float(value)
+    if v != v or math.isinf(v) or v == 0:
+        return f"{v:.{places}f}"
+    return f"{v:.{max(places, 2 - math.floor(math.log10(abs(v))))}f}"
+
+
 HEARTBEAT_S = 10.0  # without a terminal: a line at least this often, progress or not
 
 

@@ -19,7 +19,7 @@ from pipeline.geometry import path_length
 from pipeline.parallel import run_chunks
 from pipeline.params import Params
 from pipeline.planning import planner_kwargs
-from pipeline.progress import say
+from pipeline.progress import fixed, say
 from pipeline.seeds import derive_seed
 from pipeline.smoothing import smooth_chunk
 from pipeline.stage_main import stage_main
@@ -169,8 +169,8 @@ def run_smooth(params: Params, root: Path = Path(".")) -> dict:
             most = max(most, int(pc.max(t.column("n_candidates")).as_py() or 0))
     stats = {"pairs": n_out, "mean_length": len_sum / max(n_out, 1),
              "mean_raw_length_of_kept": raw_sum / max(n_out, 1)}
-    say(f"smooth: {n_out} pairs, mean length {stats['mean_length']:.3f} "
-        f"(raw {stats['mean_raw_length_of_kept']:.3f}), shortest of up to {most} restarts")
+    say(f"smooth: {n_out} pairs, mean length {fixed(stats['mean_length'], 3)} "
+        f"(raw {fixed(stats['mean_raw_length_of_kept'], 3)}), shortest of up to {most} restarts")
     return stats
 
 
@@ -377,7 +377,7 @@ def run_smooth_incremental(params: Params, root: Path, env, prev, prev_in, prev_
         f"{counts['pairs_partly']} with new restarts, {counts['pairs_redone']} chosen again "
         f"({counts['restarts_reused']} of their restarts smoothed before); "
         f"{counts['restarts_smoothed']} of {counts['restarts']} restarts smoothed")
-    say(f"smooth: {len(table)} pairs, mean length {mean:.3f}")
+    say(f"smooth: {len(table)} pairs, mean length {fixed(mean, 3)}")
     return {"pairs": len(table), "mean_length": mean, **derived}
 
 

@@ -534,3 +534,19 @@ if __name__ == "__main__":
     prof = tmp_path / "s.prof"
     out = run("-m", "cProfile", "-o", str(prof), str(tmp_path / "s.py"), "0", "no-child")
     assert out.returncode == 0 and prof.stat().st_size > 0, out
+
+
+def test_reported_lengths_keep_three_significant_digits_at_any_scale():
+    """`pipeline diff` and the smooth stage's line print lengths with 4 (3) decimals, more
+    where that would leave fewer than 3 significant digits (an environment in micrometres)."""
+    import numpy as np
+
+    from pipeline.diff import _point
+    from pipeline.progress import fixed
+
+    assert fixed(2.3244, 4) == "2.3244" and fixed(2324.3871, 4) == "2324.3871"
+    assert fixed(0.0269, 4) == "0.0269" and fixed(-0.0269, 4) == "-0.0269"
+    assert fixed(0.002328, 4) == "0.00233" and fixed(0.002328, 3) == "0.00233"
+    assert fixed(0.0, 3) == "0.000" and fixed(float("nan"), 4) == "nan"
+    assert _point(np.array([0.2821, 0.2814])) == "[0.2821, 0.2814]"
+    assert _point(np.array([0.00028, 0.0003])) == "[0.000280, 0.000300]"
