@@ -209,6 +209,67 @@ def test_experts_choose_one_route_where_regression_averages(experts):
         assert verified.mean() > 0.9 and {0, 1} <= set(chosen.tolist())  # each expert one side
 
 
+def _rescaled(env: dict, factor: float, shift) -> dict:
+    """env in other units, its origin elsewhere: every coordinate x -> factor * x + shift."""
+    def move(p):
+        return [factor * v + o for v, o in zip(p, shift)]
+
+    out = copy.deepcopy(env)
+    for key in ("bounds", "start_region", "goal_region"):
+        out[key] = {"low": move(env[key]["low"]), "high": move(env[key]["high"])}
+    out["inflation"] = factor * env["inflation"]
+    for ob, new in zip(env["obstacles"], out["obstacles"]):
+        if "box" in ob:
+            new["box"] = {"low": move(ob["box"]["low"]), "high": move(ob["box"]["high"])}
+        else:
+            new["sphere"] = {"center": move(ob["sphere"]["center"]),
+                             "radius": factor * ob["sphere"]["radius"]}
+    return out
+
+
+@pytest.mark.parametrize("factor, shift", [(1000.0, (5000.0, -3000.0)), (0.001, (0.0, 0.0))],
+                         ids=["millimetres-elsewhere", "micrometres"])
+def test_the_units_of_the_environment_change_nothing(finished, workspace, factor, shift):
+    """A user's environment in millimetres with its origin off to one side, or in
+    micrometres: the same problem as TINY_2D, and every decision of the pipeline the same.
+    The endpoints are the scaled ones, the RRT solves the same solves (OMPL's range and
+    motion-check resolution scale with the bounds), the depth, the ceiling and the
+    evaluation the same: no tolerance in the code is an absolute length.  The smooth
+    stage's report keeps 3 significant digits at any scale."""
+    import pyarrow.parquet as pq
+
+    rel = workspace.write_env(_rescaled(TINY_2D, factor, shift), "scaled")
+    workspace.write_params(rel)
+    proc = workspace.cli("run", "all", check=True)
+    shift = np.asarray(shift)
+
+    def table(ws, rel):
+        return pq.read_table(ws.file(rel))
+
+    a, b = table(finished, paths.ENDPOINTS), table(workspace, paths.ENDPOINTS)
+    for col in ("start", "goal"):
+        want = factor * np.array(a.column(col).to_pylist()) + shift
+        assert np.allclose(np.array(b.column(col).to_pylist()), want, rtol=0, atol=1e-12 * factor * 1e3)
+    a, b = table(finished, paths.PATHS_RAW), table(workspace, paths.PATHS_RAW)
+    assert a.column("status").to_pylist() == b.column("status").to_pylist()
+    same = ((a.column("n_states").to_numpy() == b.column("n_states").to_numpy())
+            & np.isclose(factor * a.column("length").to_numpy(), b.column("length").to_numpy(),
+                         rtol=1e-6, atol=0))
+    assert same.mean() >= 0.95, same.mean()  # a check at a boundary may round the other way
+    ref = json.loads(finished.file(paths.EVAL_METRICS).read_text())
+    got = json.loads(workspace.file(paths.EVAL_METRICS).read_text())
+    for key in ("depth", "n_queries", "oracle_collision_free_rate", "collision_free_rate_repaired",
+                "rrt_solved_rate"):
+        assert got[key] == ref[key], key
+    one = 1 / ref["n_queries"]  # a smoothed path that rounds differently may move one answer
+    assert abs(got["collision_free_rate"] - ref["collision_free_rate"]) <= one + 1e-12
+    assert abs(got["path_length_ratio_median"] - ref["path_length_ratio_median"]) <= 0.02
+    line = next(ln for ln in proc.stderr.splitlines() if ln.startswith("smooth: ") and "mean length" in ln)
+    mean = float(line.split("mean length ")[1].split()[0])
+    ref_mean = pq.read_table(workspace.file(paths.PATHS_SMOOTH)).column("length").to_numpy().mean()
+    assert abs(mean - ref_mean) <= 0.005 * ref_mean, line  # 3 significant digits, not "0.002"
+
+
 def test_four_dimensions_end_to_end(workspace):
     rel = workspace.write_env(layouts.generate("block", 4, 2), "block4d")
     workspace.write_params(rel, sample={"n_pairs": 40}, midpoints={"depth": "auto", "max_depth": 3})
