@@ -26,7 +26,7 @@ from .errors import ArtifactError, InputError, PipelineError
 from .hashing import Hasher
 from .inputs import load_yaml, parse_yaml
 from .lockfile import _damaged, current_entry, parse_lock
-from .progress import fixed
+from .progress import decimals, fixed
 from .runner import HISTORY
 
 
@@ -309,7 +309,7 @@ def _point(p) -> str:
     significant digits (:func:`pipeline.progress.fixed`)."""
     import numpy as np
 
-    digits = len(fixed(np.abs(p).max(), 4).split(".")[1]) if len(p) else 4
+    digits = decimals(np.abs(p).max(), 4) if len(p) else 4
     return "[" + ", ".join(f"{v:.{digits}f}" for v in p) + "]"
 
 

@@ -25,16 +25,22 @@ def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def decimals(value: float, places: int) -> int:
+    """The decimals :func:`fixed` prints ``value`` with: ``places``, or more where that
+    would leave fewer than 3 significant digits."""
+    import math
+
+    v = abs(float(value))
+    if not math.isfinite(v) or v == 0:
+        return places
+    return max(places, 2 - math.floor(math.log10(v)))
+
+
 def fixed(value: float, places: int) -> str:
     """``value`` with ``places`` decimals, or as many more as keep 3 significant digits: an
     environment in micrometres (lengths of 0.002) reads ``0.00233``, not ``0.002``, while
     one in metres or millimetres reads as with ``places``."""
-    import math
-
-    v = float(value)
-    if v != v or math.isinf(v) or v == 0:
-        return f"{v:.{places}f}"
-    return f"{v:.{max(places, 2 - math.floor(math.log10(abs(v))))}f}"
+    return f"{float(value):.{decimals(value, places)}f}"
 
 
 HEARTBEAT_S = 10.0  # without a terminal: a line at least this often, progress or not

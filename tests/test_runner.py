@@ -550,3 +550,4 @@ def test_reported_lengths_keep_three_significant_digits_at_any_scale():
     assert fixed(0.0, 3) == "0.000" and fixed(float("nan"), 4) == "nan"
     assert _point(np.array([0.2821, 0.2814])) == "[0.2821, 0.2814]"
     assert _point(np.array([0.00028, 0.0003])) == "[0.000280, 0.000300]"
+    assert _point(np.array([np.nan, 0.5])) == "[nan, 0.5000]"  # no crash on a damaged table
