@@ -97,7 +97,33 @@ def _draw_env_2d(ax, env):
             ax.add_patch(Circle(o.center[:2], o.radius, color="0.25"))
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
-    ax.set_aspect("equal")
+    ax.set_aspect(_stretch(env))
+
+
+MAX_SHAPE = 4.0  # a 2D plot's axes are at most this many times wider than tall, or taller
+
+
+def _stretch(env) -> float:
+    """The 2D axes' aspect (a y unit's length over an x unit's): 1, to scale, unless the
+    bounds are more than MAX_SHAPE times wider than tall (or taller than wide); then the
+    short axis is stretched to that shape, or a 20:1 corridor would be a line."""
+    w = env.bounds.high[0] - env.bounds.low[0]
+    h = env.bounds.high[1] - env.bounds.low[1]
+    shape = h / w
+    return min(max(shape, 1 / MAX_SHAPE), MAX_SHAPE) / shape
+
+
+def _drawn_shape(env) -> float:
+    """Height over width of the 2D axes as drawn (within [1 / MAX_SHAPE, MAX_SHAPE])."""
+    return _stretch(env) * ((env.bounds.high[1] - env.bounds.low[1])
+                            / (env.bounds.high[0] - env.bounds.low[0]))
+
+
+def _stretch_note(env) -> str:
+    a = _stretch(env)
+    if a == 1:
+        return ""
+    return f" (y stretched x{a:.3g})" if a > 1 else f" (x stretched x{1 / a:.3g})"
 
 
 def _box_faces(lo, hi):
@@ -133,10 +159,16 @@ def _draw_env_3d(ax, env):
 def paths_plot(target: Path, env, recalled: np.ndarray, rrt: list, collided: np.ndarray,
                title: str) -> None:
     """Recalled paths (blue, red where they collide) beside smoothed RRT paths (orange)."""
+    square = True
     if env.dimension == 2:
-        fig = Figure(figsize=(6.4, 6.4))
+        shape = _drawn_shape(env)
+        square = 0.5 <= shape <= 2
+        # far from square: the long side 9 in, the legend below the axes
+        fig = Figure(figsize=(6.4, 6.4) if square else
+                     (9, 9 * shape + 1.5) if shape < 1 else (9 / shape + 1.5, 9))
         ax = fig.subplots()
         _draw_env_2d(ax, env)
+        title += _stretch_note(env)
         for path in rrt:
             ax.plot(path[:, 0], path[:, 1], color="tab:orange", lw=1.0, alpha=0.8)
         for path, bad in zip(recalled, collided):
@@ -155,7 +187,11 @@ def paths_plot(target: Path, env, recalled: np.ndarray, rrt: list, collided: np.
     handles = [Line2D([], [], color="tab:blue", marker="o", ms=3, label="recalled (L-MLN)"),
                Line2D([], [], color="tab:orange", label="RRT + smoothing"),
                Line2D([], [], color="tab:red", marker="o", ms=3, label="recalled, colliding")]
-    ax.legend(handles=handles, loc="upper right", fontsize=8)
+    if square:
+        ax.legend(handles=handles, loc="upper right", fontsize=8)
+    else:  # inside, it would hide much of a thin strip
+        ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=3,
+                  fontsize=8, frameon=False)
     ax.set_title(title, fontsize=10)
     _save(fig, target)
 
@@ -169,7 +205,10 @@ def midpoints_plot(target: Path, env, true_pts: np.ndarray, recalled_pts: np.nda
     k = min(len(true_pts), 7)
     cols = min(k, 4)
     rows = int(np.ceil(k / cols))
-    fig = Figure(figsize=(3.4 * cols, 3.4 * rows))
+    shape = _drawn_shape(env) if env.dimension == 2 else 1.0
+    pw, ph = (3.4, 3.4) if 0.5 <= shape <= 2 else (4.6, 4.6 * shape + 0.7) if shape < 1 else \
+        (4.6 / shape + 0.7, 4.6)  # a panel: square, or the environment's drawn shape
+    fig = Figure(figsize=(pw * cols, ph * rows))
     axes = fig.subplots(rows, cols, squeeze=False)
     for net in range(k):
         ax = axes[net // cols][net % cols]
@@ -194,7 +233,8 @@ def midpoints_plot(target: Path, env, true_pts: np.ndarray, recalled_pts: np.nda
     fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=len(labels), frameon=False,
                bbox_to_anchor=(0.5, -0.02))
     fig.suptitle("Points of the recalled paths against the dataset's own (test pairs"
-                 + (", x-y view" if env.dimension >= 3 else "") + ")", fontsize=10)
+                 + (", x-y view" if env.dimension >= 3 else "") + ")"
+                 + (_stretch_note(env) if env.dimension == 2 else ""), fontsize=10)
     _save(fig, target)
 
 

@@ -57,6 +57,41 @@ def test_path_plot_of_a_high_dimensional_box_does_not_enumerate_its_corners(tmp_
     assert peak < 200 * 2**20, peak  # 2^50 corners would be petabytes
 
 
+@pytest.mark.parametrize("width, height, drawn", [(20.0, 1.0, "wide"), (1.0, 20.0, "tall"),
+                                                   (2.0, 1.5, "square")])
+def test_plots_of_bounds_far_from_square_stay_readable(tmp_path, width, height, drawn):
+    """A 20:1 corridor drawn to scale is a line with the legend over it: beyond 4:1 the short
+    axis is stretched to 4:1 (the title says by how much) and the legend goes below."""
+    import struct
+
+    from pipeline import plots
+    from pipeline.env import parse_env
+
+    env = parse_env({"name": "strip", "dimension": 2,
+                     "bounds": {"low": [0.0, 0.0], "high": [width, height]},
+                     "start_region": {"low": [0.0, 0.0], "high": [0.1 * width, height]},
+                     "goal_region": {"low": [0.9 * width, 0.0], "high": [width, height]},
+                     "inflation": 0.01,
+                     "obstacles": [{"box": {"low": [0.4 * width, 0.0],
+                                            "high": [0.5 * width, 0.5 * height]}}]}, "strip")
+    rng = np.random.default_rng(0)
+    recalled = rng.random((3, 5, 2)) * [width, height]
+    rrt = [rng.random((4, 2)) * [width, height] for _ in range(3)]
+    plots.paths_plot(tmp_path / "paths.png", env, recalled, rrt, np.array([False, True, False]), "t")
+    w, h = struct.unpack(">II", (tmp_path / "paths.png").read_bytes()[16:24])  # the PNG's IHDR
+    if drawn == "square":
+        assert plots._stretch(env) == 1 and 0.6 < h / w < 1.4, (w, h)
+    elif drawn == "wide":  # 4:1 as drawn, with the title, ticks and the legend around it
+        assert plots._stretch(env) == 5 and 0.15 < h / w < 0.6, (w, h)
+    else:
+        assert plots._stretch(env) == 0.2 and 1.5 < h / w < 6, (w, h)
+    # the panels of the midpoints plot take the same shape (its title and legend set its size)
+    plots.midpoints_plot(tmp_path / "midpoints.png", env, recalled[:1], recalled[:1] + 0.01)
+    assert (tmp_path / "midpoints.png").read_bytes()[:4] == b"\x89PNG"
+    assert plots._stretch_note(env) == {"wide": " (y stretched x5)", "tall": " (x stretched x5)",
+                                        "square": ""}[drawn]
+
+
 # ---------------------------------------------------------------------------------------------
 # shared helpers
 
