@@ -85,7 +85,8 @@ def test_plots_of_bounds_far_from_square_stay_readable(tmp_path, width, height, 
         assert plots._stretch(env) == 5 and 0.15 < h / w < 0.6, (w, h)
     else:
         assert plots._stretch(env) == 0.2 and 1.5 < h / w < 6, (w, h)
-    # the panels of the midpoints plot take the same shape (its title and legend set its size)
+    # the midpoints plot draws too (its panels' shape is not asserted: its title and legend
+    # set the image's size)
     plots.midpoints_plot(tmp_path / "midpoints.png", env, recalled[:1], recalled[:1] + 0.01)
     assert (tmp_path / "midpoints.png").read_bytes()[:4] == b"\x89PNG"
     assert plots._stretch_note(env) == {"wide": " (y stretched x5)", "tall": " (x stretched x5)",
