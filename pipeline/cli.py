@@ -241,7 +241,8 @@ def _point(text: str, name: str):
 @click.option("--goal", required=True, help="Goal point, comma-separated.")
 @click.option("--json", "as_json", is_flag=True, help="Print the path as JSON.")
 @click.option("--repair", is_flag=True,
-              help="If no recalled candidate is collision-free, replan its failing segments with OMPL.")
+              help="If no recalled path is collision-free, plan the query with OMPL's RRT "
+                   "(smoothed) instead.")
 @click.option("--full-depth", is_flag=True,
               help="Run every network of the hierarchy (the paper's recall) instead of "
                    "straightening the spans whose chord keeps the environment's clearance.")
@@ -319,7 +320,7 @@ def _workspace_env(model):
 
 
 def _repair_one(model, path, env=None):
-    """Replan the failing segments of one recalled path in a worker process (OMPL), in
+    """Plan the query of one unverified recalled path again in a worker process (OMPL), in
     ``env`` (default: the model's environment)."""
     import numpy as np
 

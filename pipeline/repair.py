@@ -1,4 +1,5 @@
-"""Worker ops of the evaluate stage: the RRT baseline and the repair of recalled paths.
+"""Worker ops of the evaluate stage: the RRT baseline and the repair of recalled paths
+(both RRT + smoothing).
 Run inside worker processes only (see :mod:`pipeline.worker`)."""
 
 from __future__ import annotations
@@ -22,37 +23,38 @@ def query_chunk(job: dict) -> list:
 
 
 def repair_chunk(job: dict) -> list:
-    """Repair recalled paths against the real obstacles by replanning failing segments.
+    """Repair recalled paths that meet a real obstacle: plan the query again, one RRT solve
+    from its start to its goal, smoothed as the dataset's paths are.
 
-    Vertices inside a real obstacle are dropped; each remaining segment that
-    collides is replaced by an OMPL plan between its endpoints.  If a segment
-    cannot be planned, the whole path falls back to the RRT path of the pair
-    (``fallback``), which is collision-free by construction.  Each item is timed.
+    The solve keeps the inflated obstacles' clearance, as the training paths do; where the
+    start or goal lies within that clearance (a user's query can), it is solved on the
+    real obstacles instead.  If neither solve succeeds, the path falls back to the pair's
+    RRT path (``fallback``), collision-free by construction, or to none.  Each item is
+    timed.  A path already clear of the real obstacles is returned as it is ("none").
+
+    Replanning only the colliding segments, which this replaced, cost more and gave
+    longer paths (``python bench/repair_ab.py``, on the failing queries of three kept
+    layouts: 2D one box, the two 3D lattices): 1.3-5.6 ms per query at the median (p90
+    1.6-30 ms) against 1.1-3.5 ms (p90 1.1-5.3 ms), the median length over the query's
+    own RRT path 1.005-1.099 against 0.990-1.012.  A segment's ends hug the obstacle it
+    crosses, where most of RRT's extensions collide: 148 motion checks per segment solve
+    against 45 for the whole query (medians, the 3D lattice with start and goal anywhere).
     """
-    planner = planner_from_job(job, inflation=0.0)
+    real = planner_from_job(job, inflation=0.0)
+    planners = (planner_from_job(job), real)
     out = []
     for pair_id, path, fallback in job["items"]:
         t0 = time.perf_counter()
-        pts = [list(p) for p in path]
-        keep = [pts[0]] + [p for p in pts[1:-1] if planner.state_valid(p)] + [pts[-1]]
-        repaired = [tuple(keep[0])]
-        method = "none" if len(keep) == len(pts) else "segments"
-        ok = True
-        for a, b in zip(keep, keep[1:]):
-            if planner.segment_free(a, b):
-                repaired.append(tuple(b))
-                continue
-            method = "segments"
-            status, states, _c, _s = planner.solve(a, b)
-            if status != "exact":
-                ok = False
+        if real.path_valid(path):
+            out.append((pair_id, [tuple(p) for p in path], "none", time.perf_counter() - t0))
+            continue
+        repaired, method = [], "failed"
+        for planner in planners:
+            status, states, _c, _s = planner.solve(path[0], path[-1])
+            if status == "exact":
+                repaired, method = smooth_path(planner, states, job["steps"]), "replanned"
                 break
-            states = smooth_path(planner, states, job["steps"])
-            repaired.extend(states[1:])
-        if not ok:
-            if fallback:
-                repaired, method = [tuple(p) for p in fallback], "fallback"
-            else:
-                repaired, method = [], "failed"
+        if method == "failed" and fallback:
+            repaired, method = [tuple(p) for p in fallback], "fallback"
         out.append((pair_id, repaired, method, time.perf_counter() - t0))
     return out

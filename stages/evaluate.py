@@ -115,7 +115,7 @@ def run_evaluate(params: Params, root: Path = Path(".")) -> dict:
     reasons = failure_reasons(verified, [bool(o) if h else None for o, h in zip(oracle_ok, has_ref)],
                               deviation, env.inflation)
 
-    # 4. repair what the network could not answer, by replanning its failing segments
+    # 4. repair what the network could not answer: RRT + smoothing on the query again
     repaired = {int(i): recalled[j] for j, i in enumerate(ids)}
     method = {int(i): "none" for i in ids}
     repair_s = np.zeros(n_q)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+from types import SimpleNamespace
 
 import jsonschema
 import numpy as np
@@ -29,21 +30,36 @@ def test_planted_colliding_path_is_detected_and_repaired():
     # straight through the central block, with a vertex inside it
     planted = np.array([[-0.8, 0.8], [-0.2, -0.2], [0.8, -0.8]])
     clean = np.array([[-0.8, 0.8], [-0.2, 0.4], [0.3, 0.35], [0.6, 0.0], [0.8, -0.8]])
+    # a start within the inflation of the central block but outside the block itself: a
+    # user's query can lie there, and the inflated obstacles' solve rejects it
+    block = [o for o in env.obstacles if hasattr(o, "low")][0]
+    near = [block.low[0] - env.inflation / 2, (block.low[1] + block.high[1]) / 2]
+    hugging = np.array([near, [0.8, -0.8]])
+    assert env.free(np.array([near]), inflated=False)[0] and not env.free(np.array([near]))[0]
     assert collides(np.stack([planted[[0, 2]], planted[[0, 2]]]), env).all()
     assert collides(planted[None], env)[0] and not collides(clean[None], env)[0]
+    assert collides(hugging[None], env)[0]
     job = {"op": repair_chunk, "env": env.canonical_json(), "seed": 5,
            "planner": {"planner": "RRT", "max_checks": 20000, "time_limit": 10.0},
            "steps": ["reduce_vertices", "partial_shortcut"],
-           "items": [(0, planted.tolist(), []), (1, clean.tolist(), [])], "chunk": "t"}
-    (pid0, fixed, how0, s0), (pid1, same, how1, s1) = run_in_subprocess(job)
-    assert s0 > 0 and s1 > 0  # every item is timed
+           "items": [(0, planted.tolist(), []), (1, clean.tolist(), []), (2, hugging.tolist(), [])],
+           "chunk": "t"}
+    (_, fixed, how0, s0), (_, same, how1, s1), (_, near_fix, how2, s2) = run_in_subprocess(job)
+    assert s0 > 0 and s1 > 0 and s2 > 0  # every item is timed
     fixed = np.asarray(fixed)
-    assert how0 == "segments" and path_ok(fixed, env)
+    assert how0 == "replanned" and path_ok(fixed, env)
     assert np.allclose(fixed[0], planted[0]) and np.allclose(fixed[-1], planted[-1])
+    # the replanned query keeps the clearance of the training paths: clear of the inflated
+    # obstacles too, not just of the real ones
+    grown = SimpleNamespace(obstacles=env.inflated(), bounds=env.bounds)
+    assert not collides(fixed[None], grown)[0]
     assert how1 == "none" and np.allclose(same, clean)
+    near_fix = np.asarray(near_fix)
+    assert how2 == "replanned" and path_ok(near_fix, env)
+    assert np.allclose(near_fix[0], near) and np.allclose(near_fix[-1], [0.8, -0.8])
 
 
-def test_repair_falls_back_to_the_rrt_path_when_a_segment_cannot_be_planned():
+def test_repair_falls_back_to_the_rrt_path_when_the_query_cannot_be_planned():
     env = parse_env(copy.deepcopy(TINY_2D))
     planted = np.array([[-0.8, 0.8], [-0.2, -0.2], [0.8, -0.8]])
     fallback = [[-0.8, 0.8], [-0.2, 0.4], [0.3, 0.35], [0.6, 0.0], [0.8, -0.8]]
@@ -247,6 +263,35 @@ def test_recall_checks_the_path_against_an_environment_edited_since_training(fin
     model = load_model(ws2d.file(paths.MODEL_DIR))
     with pytest.raises(InputError, match="2 coordinates"):  # the fast path: a clear error too
         model.plan_one([-0.8, 0.8, 0.0, 0.0], [0.8, -0.8])
+
+
+def test_recall_repair_plans_the_query_again_where_the_path_collides(finished, tmp_path):
+    """`pipeline recall --repair`: where the recalled path meets an obstacle (here one added to
+    the environment file since the training, round the path's middle point), the query is
+    planned with RRT in the file's world, and the answer says how it came."""
+    from pipeline.env import load_env
+    from pipeline.fastpath import Obstacles
+
+    ws2d = finished.copy_to(tmp_path / "copy")
+    query = ("recall", "--start", "-0.8,0.8", "--goal", "0.8,-0.8", "--json")
+    before = json.loads(ws2d.cli(*query).stdout)
+    assert before["verified"] is True and before["source"] == "network"
+    mid = np.asarray(before["path"])[len(before["path"]) // 2]
+    rel = yaml.safe_load(ws2d.file("params.yaml").read_text())["env"]
+    doc = yaml.safe_load(ws2d.file(rel).read_text())
+    doc["obstacles"].append({"box": {"low": (mid - 0.05).tolist(), "high": (mid + 0.05).tolist()}})
+    ws2d.file(rel).write_text(yaml.safe_dump(doc, sort_keys=False))
+    now = Obstacles(load_env(ws2d.file(rel)))
+    plain = ws2d.cli(*query)
+    assert plain.returncode == 1 and json.loads(plain.stdout)["verified"] is False
+    assert not now.paths_free(np.asarray([json.loads(plain.stdout)["path"]]))[0]
+    fixed = ws2d.cli(*query, "--repair")
+    assert fixed.returncode == 0, fixed.stderr
+    got = json.loads(fixed.stdout)
+    assert got["verified"] is True and got["source"] == "replanned"
+    path = np.asarray(got["path"])
+    assert now.paths_free(path[None])[0]  # clear in the file's world, the new box included
+    assert np.allclose(path[0], [-0.8, 0.8]) and np.allclose(path[-1], [0.8, -0.8])
 
 
 def test_curves_plot_child_draws_the_same_bytes_and_a_failed_child_falls_back(monkeypatch):
