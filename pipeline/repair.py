@@ -26,11 +26,12 @@ def repair_chunk(job: dict) -> list:
     """Repair recalled paths that meet a real obstacle: plan the query again, one RRT solve
     from its start to its goal, smoothed as the dataset's paths are.
 
-    The solve keeps the inflated obstacles' clearance, as the training paths do; where the
-    start or goal lies within that clearance (a user's query can), it is solved on the
-    real obstacles instead.  If neither solve succeeds, the path falls back to the pair's
-    RRT path (``fallback``), collision-free by construction, or to none.  Each item is
-    timed.  A path already clear of the real obstacles is returned as it is ("none").
+    The solve keeps the inflated obstacles' clearance, as the training paths do; where it
+    fails (a start or goal within that clearance, as a user's query can be, or a passage
+    narrower than it), the query is solved on the real obstacles.  If that fails too, the
+    path falls back to the pair's RRT path (``fallback``), collision-free by construction,
+    or to none.  Each item is timed.  A path already clear of the real obstacles is
+    returned as it is ("none").
 
     Replanning only the colliding segments, which this replaced, cost more and gave
     longer paths (``python bench/repair_ab.py``, on the failing queries of three kept
