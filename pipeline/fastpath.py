@@ -43,27 +43,16 @@ MIXED = -1  # the expert of an answer that mixes the experts' top levels (_mixed
 STITCHED = -2  # the expert of an answer stitched from two halves (_stitch)
 LANES = 8  # floats per vector of _layer (256 bits: AVX2, or two NEON registers)
 RUN = 4  # vectors of outputs that _layer accumulates at once (32 outputs)
+GROUP = 4  # queries that _layer_g runs through one network at once
+GROUP_RUN = 2  # vectors of outputs per query that _layer_g accumulates at once
 
 
-@intrinsic
-def _layer(typingctx, W, b, layer, net, x, y, relu, n_out, n_in):
-    """y[:n_out] = W[layer, net, :n_in, :n_out]^T x + b[layer, net, :n_out] (ReLU where
-    ``relu``), a layer stored (in, out) as :func:`pack_layers` stores every layer but the
-    last; n_out a multiple of LANES (the padded hidden width).
-
-    Written as LLVM vector code: for each input i, the row W[i, j:j + 32] times x[i] is
-    added into four vectors of accumulators held in registers, so no dot product ends in
-    a horizontal sum (the (out, in) form of :func:`_dense` spends as many instructions on
-    those sums as on the multiply-adds).  numba's own loops could not say this: its
-    vectoriser keeps such accumulators in memory (measured slower, 0.57-1.18 us per
-    network).  Measured on this project's 2-core machine, a 4 x 30 network of 2D inputs
-    over 28 networks in turn: 0.23 us against 0.32 us (0.16 against 0.29 us when one
-    network's weights stay in L1)."""
-    arrays = (W, 4), (b, 3), (x, 1), (y, 1)
-    if not all(isinstance(a, types.Array) and a.dtype == types.float32 and a.layout == "C"
-               and a.ndim == nd for a, nd in arrays):
-        return None  # the code below reads rows by shape: C-contiguous float32 only
-    sig = types.void(W, b, layer, net, x, y, relu, n_out, n_in)
+def _layer_codegen(n_queries: int, run_vecs: int):
+    """LLVM code of one layer for ``n_queries`` inputs at once (:func:`_layer`, :func:`_layer_g`):
+    ``run_vecs`` vectors of outputs accumulated per query and pass over the inputs.  Each
+    output of each query is its bias, then one fused multiply-add per input in input
+    order, so a query's outputs are the same bits whichever of the two kernels, and with
+    how many other queries, computes them."""
 
     def codegen(context, builder, signature, args):
         t_w, t_b, t_layer, t_net, t_x, t_y, t_relu, t_out, t_in = signature.args
@@ -87,8 +76,12 @@ def _layer(typingctx, W, b, layer, net, x, y, relu, n_out, n_in):
                                           cgutils.unpack_tuple(builder, ba.shape),
                                           cgutils.unpack_tuple(builder, ba.strides), t_b.layout,
                                           [layer_v, net_v, zero])
-        x_p = context.make_array(t_x)(context, builder, x_v).data
-        y_p = context.make_array(t_y)(context, builder, y_v).data
+        xa = context.make_array(t_x)(context, builder, x_v)
+        ya = context.make_array(t_y)(context, builder, y_v)
+        x_p, y_p = xa.data, ya.data
+        # floats from one query's row of x (of y) to the next: the 2-D arrays' row length
+        ldx = cgutils.unpack_tuple(builder, xa.shape)[-1]
+        ldy = cgutils.unpack_tuple(builder, ya.shape)[-1]
         row_len = w_shape[3]  # floats from one input's row of weights to the next
         fmuladd = cgutils.get_or_insert_function(
             builder.module, ir.FunctionType(vec, [vec, vec, vec]), f"llvm.fmuladd.v{LANES}f32")
@@ -102,34 +95,80 @@ def _layer(typingctx, W, b, layer, net, x, y, relu, n_out, n_in):
             return builder.load(builder.bitcast(builder.gep(p, [offset]), vptr), align=4)
 
         def run(j0, n_vec):
-            """Outputs j0 .. j0 + n_vec * LANES."""
-            acc = [cgutils.alloca_once_value(builder, load(b_row, builder.add(j0, const(k * LANES))))
-                   for k in range(n_vec)]  # entry-block slots: LLVM keeps them in registers
+            """Outputs j0 .. j0 + n_vec * LANES of every query."""
+            bias = [load(b_row, builder.add(j0, const(k * LANES))) for k in range(n_vec)]
+            acc = [[cgutils.alloca_once_value(builder, bias[k]) for k in range(n_vec)]
+                   for _ in range(n_queries)]  # entry-block slots: LLVM keeps them in registers
             with cgutils.for_range(builder, in_v) as loop:
-                xi = builder.insert_element(ir.Constant(vec, ir.Undefined),
-                                            builder.load(builder.gep(x_p, [loop.index])),
-                                            ir.Constant(ir.IntType(32), 0))
-                xi = builder.shuffle_vector(xi, ir.Constant(vec, ir.Undefined), splat)
                 row = builder.add(builder.mul(loop.index, row_len), j0)
+                w = [load(w_rows, builder.add(row, const(k * LANES))) for k in range(n_vec)]
+                for q in range(n_queries):
+                    at = builder.add(builder.mul(const(q), ldx), loop.index)
+                    xi = builder.insert_element(ir.Constant(vec, ir.Undefined),
+                                                builder.load(builder.gep(x_p, [at])),
+                                                ir.Constant(ir.IntType(32), 0))
+                    xi = builder.shuffle_vector(xi, ir.Constant(vec, ir.Undefined), splat)
+                    for k in range(n_vec):
+                        builder.store(builder.call(fmuladd, [w[k], xi, builder.load(acc[q][k])]),
+                                      acc[q][k])
+            for q in range(n_queries):
                 for k in range(n_vec):
-                    w = load(w_rows, builder.add(row, const(k * LANES)))
-                    builder.store(builder.call(fmuladd, [w, xi, builder.load(acc[k])]), acc[k])
-            for k in range(n_vec):
-                v = builder.load(acc[k])
-                v = builder.select(relu_v, builder.select(builder.fcmp_ordered(">", v, vzero),
-                                                          v, vzero), v)
-                dst = builder.gep(y_p, [builder.add(j0, const(k * LANES))])
-                builder.store(v, builder.bitcast(dst, vptr), align=4)
+                    v = builder.load(acc[q][k])
+                    v = builder.select(relu_v, builder.select(builder.fcmp_ordered(">", v, vzero),
+                                                              v, vzero), v)
+                    at = builder.add(builder.mul(const(q), ldy), builder.add(j0, const(k * LANES)))
+                    builder.store(v, builder.bitcast(builder.gep(y_p, [at]), vptr), align=4)
 
-        n_runs = builder.sdiv(out_v, const(RUN * LANES))
+        step = run_vecs * LANES
+        n_runs = builder.sdiv(out_v, const(step))
         with cgutils.for_range(builder, n_runs) as loop:
-            run(builder.mul(loop.index, const(RUN * LANES)), RUN)
-        done = builder.mul(n_runs, const(RUN * LANES))
+            run(builder.mul(loop.index, const(step)), run_vecs)
+        done = builder.mul(n_runs, const(step))
         with cgutils.for_range(builder, builder.sdiv(builder.sub(out_v, done), const(LANES))) as loop:
             run(builder.add(done, builder.mul(loop.index, const(LANES))), 1)
         return context.get_dummy_value()
 
-    return sig, codegen
+    return codegen
+
+
+def _layer_sig(W, b, layer, net, x, y, relu, n_out, n_in, io_ndim):
+    arrays = (W, 4), (b, 3), (x, io_ndim), (y, io_ndim)
+    if not all(isinstance(a, types.Array) and a.dtype == types.float32 and a.layout == "C"
+               and a.ndim == nd for a, nd in arrays):
+        return None  # the code reads rows by shape: C-contiguous float32 only
+    return types.void(W, b, layer, net, x, y, relu, n_out, n_in)
+
+
+@intrinsic
+def _layer(typingctx, W, b, layer, net, x, y, relu, n_out, n_in):
+    """y[:n_out] = W[layer, net, :n_in, :n_out]^T x + b[layer, net, :n_out] (ReLU where
+    ``relu``), a layer stored (in, out) as :func:`pack_layers` stores every layer but the
+    last; n_out a multiple of LANES (the padded hidden width).
+
+    Written as LLVM vector code: for each input i, the row W[i, j:j + 32] times x[i] is
+    added into four vectors of accumulators held in registers, so no dot product ends in
+    a horizontal sum (the (out, in) form of :func:`_dense` spends as many instructions on
+    those sums as on the multiply-adds).  numba's own loops could not say this: its
+    vectoriser keeps such accumulators in memory (measured slower, 0.57-1.18 us per
+    network).  Measured on this project's 2-core machine, a 4 x 30 network of 2D inputs
+    over 28 networks in turn: 0.23 us against 0.32 us (0.16 against 0.29 us when one
+    network's weights stay in L1)."""
+    sig = _layer_sig(W, b, layer, net, x, y, relu, n_out, n_in, 1)
+    return None if sig is None else (sig, _layer_codegen(1, RUN))
+
+
+@intrinsic
+def _layer_g(typingctx, W, b, layer, net, x, y, relu, n_out, n_in):
+    """:func:`_layer` for GROUP queries at once through the same network: x (GROUP, >= n_in)
+    and y (GROUP, >= n_out), a query per row.  Each row of weights is loaded once for the
+    group, so the weights are read from memory once per GROUP queries, not per query;
+    a query's outputs are the same bits as :func:`_layer`'s.  Measured on this project's
+    2-core machine (a one-off microbenchmark, 4 x 30 networks of 2D inputs, 70 networks
+    in turn): 0.12 us per network and query against 0.21 us; 2 vectors of outputs per
+    query at once were faster than 4 (0.16 us), and groups of 4 than of 6, 8 or 16
+    (0.12-0.26 us)."""
+    sig = _layer_sig(W, b, layer, net, x, y, relu, n_out, n_in, 2)
+    return None if sig is None else (sig, _layer_codegen(GROUP, GROUP_RUN))
 
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always", _nrt=False)
@@ -210,6 +249,22 @@ def _net(net, x, W, b, n_in, n_out, h0, h1):
         in_h1 = not in_h1
     _dense(W, b, last, net, a, c, False, n_out, hid)
     return in_h1
+
+
+@njit(cache=True, nogil=True, fastmath=True, _nrt=False)
+def _net_g(net, X, W, b, n_in, n_out, H0, H1, Y):
+    """:func:`_net` for GROUP queries through network ``net`` at once: X (GROUP, >= n_in) their
+    inputs, a query per row, Y (GROUP, >= n_out) their outputs; H0, H1 (GROUP, >= H) the
+    hidden buffers.  Each query's outputs are the same bits as :func:`_net`'s."""
+    hid = W.shape[2]
+    last = W.shape[0] - 1
+    _layer_g(W, b, 0, net, X, H0, True, hid, n_in)
+    a, c = H0, H1
+    for layer in range(1, last):
+        _layer_g(W, b, layer, net, a, c, True, hid, hid)
+        a, c = c, a
+    for q in range(GROUP):
+        _dense(W, b, last, net, a[q], Y[q], False, n_out, hid)
 
 
 @njit(cache=True, nogil=True, inline="always", _nrt=False)
@@ -580,7 +635,7 @@ def _copy_ends(cand, out):
 
 @njit(cache=True, nogil=True, _nrt=False)
 def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
-            box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work):
+            box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work, tried=0):
     """Answer one query into out (m, dim); returns (chosen expert, verified).
 
     The experts are tried in the order of the gate's scores (the expert it expects
@@ -600,7 +655,9 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     answer either way (after the adaptive tries: it costs more).
 
     ``work``: the scratch arrays of :func:`_scratch`, reused query after query (each
-    array allocated per query cost about 0.05 us)."""
+    array allocated per query cost about 0.05 us).  ``tried``: how many of the first
+    adaptive tries are known not to be clear (:func:`_grouped_tries` made them): they
+    are passed over, and everything else is as without it."""
     h0, h1, x, pts64, open_, keys, order = work
     dim = start.shape[0]
     m = 1 << depth
@@ -631,7 +688,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     _order(keys, order)
     adaptive = adaptive and _straightens(margin, low, high)
     if adaptive:
-        for r in range(n_experts):
+        for r in range(tried, n_experts):
             e = order[r]
             _refine(W, b, e, n_experts, m_e, depth, top, 0, 1, cand[e], pts64, x, h0, h1,
                     margin, box_lo, box_hi, sph_c, sph_r2, open_)
@@ -761,6 +818,163 @@ def _plan_one(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends, low, high, bo
     return e, ok
 
 
+@njit(cache=True, nogil=True)
+def _group_scratch(W, GW, n_experts, m1, dim):
+    """:func:`_grouped_tries`' arrays for a block of PLAN_BLOCK queries of m1 points: the
+    float64 points and open spans of each query, its order of the experts (and their keys),
+    the queries still unanswered, one level's network items (query, span start, network)
+    and their order by network, and a group's inputs, hidden buffers and outputs."""
+    width = max(W.shape[2], GW.shape[2], 2 * dim)
+    n_items = PLAN_BLOCK * max(1, (m1 - 1) // 2)
+    return (np.empty((PLAN_BLOCK, m1, dim)), np.empty((PLAN_BLOCK, m1), dtype=np.bool_),
+            np.empty((PLAN_BLOCK, n_experts), dtype=np.int64), np.empty((PLAN_BLOCK, n_experts)),
+            np.empty(PLAN_BLOCK, dtype=np.int64), np.empty((3, n_items), dtype=np.int64),
+            np.empty(n_items, dtype=np.int64), np.empty(max(W.shape[1], 1) + 1, dtype=np.int64),
+            np.empty((GROUP, 2 * dim), dtype=np.float32),
+            np.empty((GROUP, width), dtype=np.float32), np.empty((GROUP, width), dtype=np.float32),
+            np.empty((GROUP, width), dtype=np.float32))
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, lo, hi, low,
+                   high, box_lo, box_hi, sph_c, sph_r2, margin, out, chosen, verified, work,
+                   gwork):
+    """:func:`_answer`'s adaptive tries for queries lo..hi (at most PLAN_BLOCK) together: in
+    round r, each query not yet answered tries the r-th expert of its order (the gate's
+    scores, highest first; or the one expert), completed level by level by
+    :func:`_refine`'s rule (a span's network only where its chord comes within ``margin``
+    of an obstacle).  Where a level needs the same network for several queries, GROUP of
+    them go through it at once (:func:`_net_g`), so its weights are read once for the
+    group; one left over goes alone (:func:`_node_point`).  The gate runs the same way.
+
+    For each query that a try answers (its path exactly clear, :func:`_refined_free`):
+    out[i] holds it, chosen[i] its expert and verified[i] is True, as :func:`_answer`
+    would return them, to the bit (a query's sums are the same whichever kernel computes
+    them, and a level's spans depend only on the levels above).  For the others
+    verified[i] is False and out[i] holds scratch; returns how many tries they had, for
+    :func:`_answer` (``tried``) to go on from.  Only with a gate or one expert, and where
+    recall straightens (:func:`_straightens`)."""
+    h0, h1, x = work[0], work[1], work[2]
+    pts64, open_, orders, keys, active, items, by_net, count, xg, h0g, h1g, yg = gwork
+    dim = starts.shape[1]
+    m = 1 << depth
+    nq = hi - lo
+    n_nets = W.shape[1]
+    if use_gate:  # each query's order of the experts: its gate scores, as in _answer
+        for g0 in range(0, nq, GROUP):
+            for r in range(GROUP):
+                i = lo + g0 + min(r, nq - g0 - 1)  # a short group repeats its last query
+                for c in range(dim):
+                    xg[r, c] = starts[i, c]
+                    xg[r, dim + c] = goals[i, c]
+            _net_g(0, xg, GW, Gb, 2 * dim, n_experts, h0g, h1g, yg)
+            for r in range(min(GROUP, nq - g0)):
+                for e in range(n_experts):
+                    keys[g0 + r, e] = -yg[r, e] if yg[r, e] == yg[r, e] else np.inf
+                _order(keys[g0 + r], orders[g0 + r])
+    else:
+        for q in range(nq):
+            orders[q, 0] = 0
+    for q in range(nq):
+        active[q] = q
+        verified[lo + q] = False
+    n_active = nq
+    rounds = n_experts if use_gate else 1
+    for rnd in range(rounds):
+        if n_active == 0:
+            break
+        for a in range(n_active):
+            q = active[a]
+            i = lo + q
+            for v in range(m + 1):
+                open_[q, v] = False
+            open_[q, 0] = True
+            for c in range(dim):
+                out[i, 0, c] = starts[i, c]
+                out[i, m, c] = goals[i, c]
+                pts64[q, 0, c] = out[i, 0, c]
+                pts64[q, m, c] = out[i, m, c]
+        for level in range(1, depth + 1):
+            n = 1 << (level - 1)
+            step = m // n
+            half = step // 2
+            n_items = 0
+            for a in range(n_active):
+                q = active[a]
+                i = lo + q
+                for s in range(n):
+                    ia = s * step
+                    if not open_[q, ia]:
+                        continue
+                    ib = ia + step
+                    if not _segments_hit(pts64[q], ia, ib, step, box_lo, box_hi, sph_c, sph_r2,
+                                         margin):
+                        for v in range(ia + 1, ib):
+                            f = (v - ia) / step
+                            for c in range(dim):
+                                out[i, v, c] = pts64[q, ia, c] + f * (pts64[q, ib, c] -
+                                                                      pts64[q, ia, c])
+                        open_[q, ia] = False
+                        continue
+                    items[0, n_items] = q
+                    items[1, n_items] = ia
+                    items[2, n_items] = _net_of(n + s, orders[q, rnd], n_experts, m_e)
+                    n_items += 1
+            for k in range(n_nets + 1):  # the level's items in order of their network
+                count[k] = 0
+            for k in range(n_items):
+                count[items[2, k] + 1] += 1
+            for k in range(n_nets):
+                count[k + 1] += count[k]
+            for k in range(n_items):
+                net = items[2, k]
+                by_net[count[net]] = k
+                count[net] += 1
+            k0 = 0
+            while k0 < n_items:
+                net = items[2, by_net[k0]]
+                k1 = k0
+                while k1 < n_items and k1 - k0 < GROUP and items[2, by_net[k1]] == net:
+                    k1 += 1
+                if k1 - k0 == 1:  # one query through this network: alone
+                    k = by_net[k0]
+                    q, ia = items[0, k], items[1, k]
+                    _node_point(W, b, net, ia, ia + step, ia + half, out[lo + q], x, h0, h1)
+                else:
+                    for r in range(GROUP):
+                        k = by_net[k0 + min(r, k1 - k0 - 1)]  # a short group repeats its last
+                        q, ia = items[0, k], items[1, k]
+                        for c in range(dim):
+                            xg[r, c] = out[lo + q, ia, c]
+                            xg[r, dim + c] = out[lo + q, ia + step, c]
+                    _net_g(net, xg, W, b, 2 * dim, dim, h0g, h1g, yg)
+                    for r in range(k1 - k0):  # as _node_point: the middle plus the offset
+                        k = by_net[k0 + r]
+                        q, ia = items[0, k], items[1, k]
+                        for c in range(dim):
+                            out[lo + q, ia + half, c] = 0.5 * (xg[r, c] + xg[r, dim + c]) + yg[r, c]
+                for r in range(k0, k1):
+                    k = by_net[r]
+                    q, t = items[0, k], items[1, k] + half
+                    for c in range(dim):
+                        pts64[q, t, c] = out[lo + q, t, c]
+                    open_[q, t] = True
+                k0 = k1
+        still = 0
+        for a in range(n_active):
+            q = active[a]
+            i = lo + q
+            if _refined_free(out[i], pts64[q], open_[q], low, high, box_lo, box_hi, sph_c,
+                             sph_r2):
+                verified[i] = True
+                chosen[i] = orders[q, rnd]
+            else:
+                active[still] = q
+                still += 1
+        n_active = still
+    return rounds
+
+
 @njit(cache=True, parallel=True)
 def _plan_many(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, low, high, box_lo,
                box_hi, sph_c, sph_r2, margin, adaptive, stitch, out, chosen, verified):
@@ -768,14 +982,25 @@ def _plan_many(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, low
     m = out.shape[1]
     dim = starts.shape[1]
     n_blocks = (n + PLAN_BLOCK - 1) // PLAN_BLOCK
+    grouped = ((use_gate or n_experts == 1) and adaptive and _straightens(margin, low, high)
+               and depth >= 1)
     for blk in prange(n_blocks):
         cand = np.empty((n_experts, m, dim), dtype=np.float32)
         work = _scratch(W, GW, n_experts, m, dim)
         swork = _stitch_scratch(n_experts, m, dim)
-        for i in range(blk * PLAN_BLOCK, min(n, (blk + 1) * PLAN_BLOCK)):
+        lo, hi = blk * PLAN_BLOCK, min(n, (blk + 1) * PLAN_BLOCK)
+        tried = 0
+        if grouped:
+            tried = _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
+                                   lo, hi, low, high, box_lo, box_hi, sph_c, sph_r2, margin,
+                                   out, chosen, verified, work,
+                                   _group_scratch(W, GW, n_experts, m, dim))
+        for i in range(lo, hi):
+            if grouped and verified[i]:
+                continue
             e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i],
                             low, high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand,
-                            out[i], work)
+                            out[i], work, tried)
             if not ok and stitch and _stitch(
                     W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i], low,
                     high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out[i], work,

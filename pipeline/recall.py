@@ -272,9 +272,14 @@ class Model:
         runs.  ``adaptive=False``: the paper's full hierarchy, all 2^d - 1 networks of
         each candidate.
 
-        The one-query kernel, over blocks of queries in parallel (numba threads):
-        measured here, 1.1 to 1.6 times the throughput of BLAS over the gate's groups of
-        queries, which this replaced.
+        Blocks of 64 queries in parallel (numba threads).  Each block makes its tries
+        together (:func:`fastpath._grouped_tries`): in round r every query not yet
+        answered tries the r-th expert of its order, level by level, and four queries that
+        need the same network at a level go through it at once, its weights read once for
+        the four.  Each query's sums run in the same order as in :meth:`plan_one`, so the
+        answers are the same bits.  What follows the tries (mixes, stitches) runs one
+        query at a time.  Measured side by side on the suite's 15 kept models (``python
+        bench/recall_ab.py``): 1.22-1.74 times the batch rate of one query at a time.
         """
         from .fastpath import _plan_many
 

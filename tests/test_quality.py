@@ -314,6 +314,45 @@ def test_compiled_network_equals_numpy(n_in, hidden, layers, n_out):
             assert np.allclose(got, ref, rtol=1e-5, atol=1e-5), (net, got, ref)
 
 
+@pytest.mark.parametrize("n_in, hidden, layers, n_out", [
+    (4, 30, 4, 2), (6, 40, 3, 3), (8, 70, 2, 4), (5, 6, 1, 9)])
+def test_grouped_network_is_the_one_query_network_to_the_bit(n_in, hidden, layers, n_out):
+    """fastpath._net_g (GROUP queries through one network at once, each row of weights read
+    once for the group) gives each query the bits of fastpath._net, at every width the
+    padding makes: Model.plan's grouped tries rely on it to answer as plan_one does."""
+    from pipeline.fastpath import GROUP, _net, _net_g, pack_layers
+
+    rng = np.random.default_rng(n_in * 10 + hidden)
+    sizes = [n_in] + [hidden] * layers + [n_out]
+    k = 3
+    mlp = [(rng.normal(size=(k, a, b)).astype(np.float32) / np.sqrt(a),
+            rng.normal(size=(k, b)).astype(np.float32)) for a, b in zip(sizes[:-1], sizes[1:])]
+    W, b = pack_layers(mlp)
+    h0, h1 = np.empty(W.shape[2], np.float32), np.empty(W.shape[2], np.float32)
+    H0, H1, Y = (np.empty((GROUP, W.shape[2]), np.float32) for _ in range(3))
+    for net in range(k):
+        X = rng.normal(size=(GROUP, n_in)).astype(np.float32)
+        _net_g(net, X, W, b, n_in, n_out, H0, H1, Y)
+        for q in range(GROUP):
+            one = (h1 if _net(net, X[q].copy(), W, b, n_in, n_out, h0, h1) else h0)[:n_out]
+            assert np.array_equal(Y[q, :n_out], one), (net, q, Y[q, :n_out], one)
+
+
+def _assert_plan_is_plan_one(model, s, g):
+    """Model.plan (its tries grouped over blocks of queries, fastpath._grouped_tries) gives
+    each query what the one-query kernel gives it, to the bit: the path, the verdict and
+    the expert.  Returns plan's experts."""
+    from pipeline.fastpath import _plan_one
+
+    out, verified, chosen = model.plan(s, g)
+    args = model._one_args(True, True)
+    for i in range(len(s)):
+        args[8][0], args[8][1] = s[i], g[i]
+        e, ok = _plan_one(*args)
+        assert ok == verified[i] and e == chosen[i] and np.array_equal(args[-1], out[i]), i
+    return chosen
+
+
 def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     """The compiled kernel (packed, padded layers) recalls what the BLAS path recalls for the
     expert it chose, and the batched and one-query entry points give the same answers;
@@ -335,11 +374,26 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
         p, ok = model.plan_one(s[i], g[i], adaptive=False)
         assert ok == verified[i] and np.allclose(p, out[i], atol=1e-5)
     unanswered = _check_adaptive(model, s, g, out, verified, chosen)
+    # the batched entry point, grouped, against the one-query kernel: every query, with
+    # answers from the first try, from later tries and from what follows them (a mix, a
+    # stitch or none), in blocks of 64 queries and a short last one (400 = 6 x 64 + 16)
+    got = _assert_plan_is_plan_one(model, s, g)
+    rank = np.array([list(o).index(c) if c >= 0 else -1 for o, c in zip(model.try_order(s, g), got)])
+    assert (rank == 0).any() and (rank > 0).any() and (got < 0).any()
+    # one expert, no gate: the grouped tries have one round
+    e, m_all = model.m_e, model.m
+    solo_nets = np.r_[np.arange(e), model.experts * e + np.arange(m_all - e)]
+    solo = Model(model.depth, model.dim, model.low, model.high,
+                 [(w[solo_nets], bias[solo_nets]) for w, bias in model.layers], card=model.card,
+                 env_json=model.env_json, out_scale=np.asarray(model.out_scale)[solo_nets])
+    assert solo.experts == 1 and not solo._use_gate
+    _assert_plan_is_plan_one(solo, s, g)
     # without a gate (experts ordered by their top levels' lengths, recalled before the rest)
     bare = Model(model.depth, model.dim, model.low, model.high, model.layers, card=model.card,
                  env_json=model.env_json, experts=model.experts,
                  expert_nodes=model.expert_nodes, out_scale=model.out_scale)
     assert not bare._use_gate
+    _assert_plan_is_plan_one(bare, s, g)  # (not grouped: the one-query kernel in blocks)
     bare_full = bare.plan(s, g, adaptive=False)
     unanswered += _check_adaptive(bare, s, g, *bare_full, saves=False)
     assert unanswered > 0  # the fallback to the full hierarchy's answer was exercised
