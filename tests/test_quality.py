@@ -283,22 +283,30 @@ def test_four_dimensions_end_to_end(workspace):
     assert meta["midpoints"]["depth"] == "auto"
 
 
-@pytest.mark.parametrize("n_in, hidden, layers, n_out", [
+NET_SHAPES = pytest.mark.parametrize("n_in, hidden, layers, n_out", [
     (4, 30, 4, 2),   # the default 2D network: one run of 32 outputs
     (6, 40, 3, 3),   # 3D, a width of 40: a run of 32 and a single vector of 8
     (8, 70, 2, 4),   # 4D, 72 after padding: two runs and a single vector
     (5, 6, 1, 9),    # an odd input count, a width below one vector, the gate's many outputs
 ])
+
+
+def _random_mlp(rng, k, n_in, hidden, layers, n_out):
+    """k random networks of the given shape, as [(W (k, in, out), b (k, out))] float32."""
+    sizes = [n_in] + [hidden] * layers + [n_out]
+    return [(rng.normal(size=(k, a, b)).astype(np.float32) / np.sqrt(a),
+             rng.normal(size=(k, b)).astype(np.float32)) for a, b in zip(sizes[:-1], sizes[1:])]
+
+
+@NET_SHAPES
 def test_compiled_network_equals_numpy(n_in, hidden, layers, n_out):
     """fastpath._net (hidden layers as vector code, stored (in, out); the output layer as dot
     products) gives each network's numpy forward pass, for every width the padding makes."""
     from pipeline.fastpath import _net, pack_layers
 
     rng = np.random.default_rng(n_in * 100 + hidden)
-    sizes = [n_in] + [hidden] * layers + [n_out]
     k = 5
-    mlp = [(rng.normal(size=(k, a, b)).astype(np.float32) / np.sqrt(a),
-            rng.normal(size=(k, b)).astype(np.float32)) for a, b in zip(sizes[:-1], sizes[1:])]
+    mlp = _random_mlp(rng, k, n_in, hidden, layers, n_out)
     W, b = pack_layers(mlp)
     h0 = np.empty(W.shape[2], np.float32)
     h1 = np.empty(W.shape[2], np.float32)
@@ -314,8 +322,7 @@ def test_compiled_network_equals_numpy(n_in, hidden, layers, n_out):
             assert np.allclose(got, ref, rtol=1e-5, atol=1e-5), (net, got, ref)
 
 
-@pytest.mark.parametrize("n_in, hidden, layers, n_out", [
-    (4, 30, 4, 2), (6, 40, 3, 3), (8, 70, 2, 4), (5, 6, 1, 9)])
+@NET_SHAPES
 def test_grouped_network_is_the_one_query_network_to_the_bit(n_in, hidden, layers, n_out):
     """fastpath._net_g (GROUP queries through one network at once, each row of weights read
     once for the group) gives each query the bits of fastpath._net, at every width the
@@ -323,11 +330,8 @@ def test_grouped_network_is_the_one_query_network_to_the_bit(n_in, hidden, layer
     from pipeline.fastpath import GROUP, _net, _net_g, pack_layers
 
     rng = np.random.default_rng(n_in * 10 + hidden)
-    sizes = [n_in] + [hidden] * layers + [n_out]
     k = 3
-    mlp = [(rng.normal(size=(k, a, b)).astype(np.float32) / np.sqrt(a),
-            rng.normal(size=(k, b)).astype(np.float32)) for a, b in zip(sizes[:-1], sizes[1:])]
-    W, b = pack_layers(mlp)
+    W, b = pack_layers(_random_mlp(rng, k, n_in, hidden, layers, n_out))
     h0, h1 = np.empty(W.shape[2], np.float32), np.empty(W.shape[2], np.float32)
     H0, H1, Y = (np.empty((GROUP, W.shape[2]), np.float32) for _ in range(3))
     for net in range(k):
