@@ -276,9 +276,30 @@ def _node_point(W, b, net, ia, ib, t, pts, x, h0, h1):
     for c in range(dim):
         x[c] = pts[ia, c]
         x[dim + c] = pts[ib, c]
-    y = h1 if _net(net, x, W, b, 2 * dim, dim, h0, h1) else h0
+    _place(pts, t, x, h1 if _net(net, x, W, b, 2 * dim, dim, h0, h1) else h0)
+
+
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
+def _place(pts, t, x, y):
+    """pts[t] = the middle of a network's two inputs x (2 dim) plus its output y (dim)."""
+    dim = pts.shape[1]
     for c in range(dim):
         pts[t, c] = 0.5 * (x[c] + x[dim + c]) + y[c]
+
+
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
+def _straighten(pts, pts64, ia, ib):
+    """The points between ia and ib evenly on the chord pts64[ia] -> pts64[ib]."""
+    for v in range(ia + 1, ib):
+        f = (v - ia) / (ib - ia)
+        for c in range(pts.shape[1]):
+            pts[v, c] = pts64[ia, c] + f * (pts64[ib, c] - pts64[ia, c])
+
+
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
+def _gate_key(score):
+    """An expert's sort key from its gate score: highest first, a NaN last."""
+    return -score if score == score else np.inf
 
 
 @njit(cache=True, nogil=True, inline="always", _nrt=False)
@@ -291,23 +312,14 @@ def _net_of(node, expert, n_experts, m_e):
 def _recall_levels(W, b, expert, n_experts, m_e, depth, lvl_from, lvl_to, pts, x, h0, h1):
     """Fill the points of levels lvl_from..lvl_to of pts (2^depth + 1, dim) with expert
     ``expert``'s hierarchical recall (pts[0], pts[-1] and the levels above already set)."""
-    dim = pts.shape[1]
     m = 1 << depth
     for level in range(lvl_from, lvl_to + 1):
         n = 1 << (level - 1)
         step = m // n
         for i in range(n):
-            ia = i * step
-            ib = ia + step
-            t = ia + step // 2
-            for c in range(dim):
-                x[c] = pts[ia, c]
-                x[dim + c] = pts[ib, c]
-            node = n + i  # heap order, 1-based
-            net = expert * m_e + node - 1 if node <= m_e else n_experts * m_e + node - 1 - m_e
-            y = h1 if _net(net, x, W, b, 2 * dim, dim, h0, h1) else h0
-            for c in range(dim):
-                pts[t, c] = 0.5 * (x[c] + x[dim + c]) + y[c]
+            ia = i * step  # node n + i, heap order (1-based)
+            _node_point(W, b, _net_of(n + i, expert, n_experts, m_e), ia, ia + step,
+                        ia + step // 2, pts, x, h0, h1)
 
 
 @njit(cache=True, nogil=True, inline="always", _nrt=False)
@@ -541,10 +553,7 @@ def _refine(W, b, expert, n_experts, m_e, depth, known, lo, level0, pts, pts64, 
                 continue
             ib = ia + step
             if not _segments_hit(pts64, ia, ib, step, box_lo, box_hi, sph_c, sph_r2, margin):
-                for v in range(ia + 1, ib):
-                    f = (v - ia) / step
-                    for c in range(dim):
-                        pts[v, c] = pts64[ia, c] + f * (pts64[ib, c] - pts64[ia, c])
+                _straighten(pts, pts64, ia, ib)
                 open_[ia] = False
                 continue
             t = ia + half
@@ -675,7 +684,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
             x[dim + c] = goal[c]
         scores = h1 if _net(0, x, GW, Gb, 2 * dim, n_experts, h0, h1) else h0
         for e in range(n_experts):
-            keys[e] = -scores[e] if scores[e] == scores[e] else np.inf  # a NaN score: last
+            keys[e] = _gate_key(scores[e])
         top = 0  # every level is computed when the candidate's turn comes
     elif n_experts == 1:
         keys[0] = 0.0
@@ -870,7 +879,7 @@ def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
             _net_g(0, xg, GW, Gb, 2 * dim, n_experts, h0g, h1g, yg)
             for r in range(min(GROUP, nq - g0)):
                 for e in range(n_experts):
-                    keys[g0 + r, e] = -yg[r, e] if yg[r, e] == yg[r, e] else np.inf
+                    keys[g0 + r, e] = _gate_key(yg[r, e])
                 _order(keys[g0 + r], orders[g0 + r])
     else:
         for q in range(nq):
@@ -909,11 +918,7 @@ def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
                     ib = ia + step
                     if not _segments_hit(pts64[q], ia, ib, step, box_lo, box_hi, sph_c, sph_r2,
                                          margin):
-                        for v in range(ia + 1, ib):
-                            f = (v - ia) / step
-                            for c in range(dim):
-                                out[i, v, c] = pts64[q, ia, c] + f * (pts64[q, ib, c] -
-                                                                      pts64[q, ia, c])
+                        _straighten(out[i], pts64[q], ia, ib)
                         open_[q, ia] = False
                         continue
                     items[0, n_items] = q
@@ -948,11 +953,9 @@ def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
                             xg[r, c] = out[lo + q, ia, c]
                             xg[r, dim + c] = out[lo + q, ia + step, c]
                     _net_g(net, xg, W, b, 2 * dim, dim, h0g, h1g, yg)
-                    for r in range(k1 - k0):  # as _node_point: the middle plus the offset
+                    for r in range(k1 - k0):
                         k = by_net[k0 + r]
-                        q, ia = items[0, k], items[1, k]
-                        for c in range(dim):
-                            out[lo + q, ia + half, c] = 0.5 * (xg[r, c] + xg[r, dim + c]) + yg[r, c]
+                        _place(out[lo + items[0, k]], items[1, k] + half, xg[r], yg[r])
                 for r in range(k0, k1):
                     k = by_net[r]
                     q, t = items[0, k], items[1, k] + half
