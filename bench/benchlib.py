@@ -31,11 +31,13 @@ def eval_queries(ws: Path, dim: int):
 
 
 def tiled(starts, goals, n: int = 20_000):
-    """The queries repeated to about ``n`` (the evaluate stage's batch size), in order."""
+    """The queries repeated to about ``n`` as the evaluate stage batches them: the whole
+    set after itself, in order (:func:`pipeline.evaluation.batch_of`; its own copy here,
+    so that ``bench/recall_ab.py`` batches an older revision's recall the same way)."""
     import numpy as np
 
     reps = max(1, n // max(len(starts), 1))
-    return np.repeat(starts, reps, axis=0), np.repeat(goals, reps, axis=0)
+    return np.tile(starts, (reps, 1)), np.tile(goals, (reps, 1))
 
 
 def batch_rounds(workspaces, rounds: int = 8, n: int = 20_000) -> dict:

@@ -23,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchlib import eval_queries  # noqa: E402
+from benchlib import eval_queries, tiled  # noqa: E402
 from pipeline.fastpath import STITCHED, _segments_hit  # noqa: E402
 from pipeline.recall import load_model  # noqa: E402
 
@@ -59,7 +59,7 @@ def single_us(model, s, g, adaptive):
 
 
 def batch_rate(model, s, g, adaptive):
-    big_s, big_g = np.repeat(s, 40, axis=0), np.repeat(g, 40, axis=0)
+    big_s, big_g = tiled(s, g, 40 * len(s))
     model.plan(big_s[:1000], big_g[:1000], adaptive=adaptive)
     best = 0.0
     for _ in range(5):

@@ -29,6 +29,18 @@ def path_ok(path: np.ndarray, env) -> bool:
     return len(path) >= 2 and not collides(path[None], env)[0]
 
 
+def batch_of(starts, goals, n: int = 20_000):
+    """The queries repeated to about ``n`` for a batch rate: the whole set after itself
+    (np.tile), so that each block of ``Model.plan`` holds as many different queries as a
+    user's batch would.  Each query repeated in place (np.repeat) would fill a block with
+    copies of one query, which all go through the same networks: measured at 3cb062c,
+    that read 6-20% above the rate on distinct queries on 14 of 15 layouts (rooms2d
+    520,663 against 488,169 paths/s), and below it on one (pillars2d: its few
+    expensive queries all in one thread's half)."""
+    reps = max(1, n // max(len(starts), 1))
+    return np.tile(starts, (reps, 1)), np.tile(goals, (reps, 1))
+
+
 def time_recall(model, starts, goals, repeats: int) -> dict:
     """Per-query time of a verified recall (:meth:`Model.plan_one`) and batched throughput
     (:meth:`Model.plan`), measured here, now.
@@ -48,8 +60,7 @@ def time_recall(model, starts, goals, repeats: int) -> dict:
             model.plan_one(starts[i], goals[i])
             best[i] = min(best[i], time.perf_counter() - t0)
     reps = max(1, repeats // 20)
-    big_s = np.repeat(starts, max(1, 20_000 // max(n, 1)), axis=0)
-    big_g = np.repeat(goals, max(1, 20_000 // max(n, 1)), axis=0)
+    big_s, big_g = batch_of(starts, goals)
     model.plan(big_s[:1000], big_g[:1000])  # warm-up
     rate = 0.0
     t_end = time.perf_counter() + 2.0  # the best of up to ``reps`` batches within about 2 s
