@@ -14,8 +14,8 @@ import yaml
 from conftest import TINY_2D, make_workspace
 from pipeline import feasibility, layouts, paths
 from pipeline.env import load_env, parse_env
-from pipeline.evaluation import collides
-from pipeline.fastpath import MIXED, STITCHED, Obstacles, knn
+from pipeline.evaluation import batch_of, collides
+from pipeline.fastpath import MIXED, PLAN_BLOCK, STITCHED, Obstacles, knn
 from pipeline.geometry import path_length
 from pipeline.nets import TrainConfig, network_layout, train_batched
 from pipeline.recall import Model
@@ -355,6 +355,22 @@ def _assert_plan_is_plan_one(model, s, g):
         e, ok = _plan_one(*args)
         assert ok == verified[i] and e == chosen[i] and np.array_equal(args[-1], out[i]), i
     return chosen
+
+
+def test_the_batch_rate_is_measured_on_distinct_queries_in_every_block():
+    """The evaluate stage's batch (and the benchmarks') holds the queries one after another,
+    so that each block of Model.plan holds as many different queries as a user's batch:
+    copies of one query side by side would go through the same networks together."""
+    rng = np.random.default_rng(3)
+    starts, goals = rng.uniform(-1, 1, (500, 2)), rng.uniform(-1, 1, (500, 2))
+    big_s, big_g = batch_of(starts, goals)
+    assert len(big_s) == len(big_g) == 20_000
+    for lo in range(0, len(big_s), PLAN_BLOCK):
+        block = np.unique(np.c_[big_s[lo:lo + PLAN_BLOCK], big_g[lo:lo + PLAN_BLOCK]], axis=0)
+        assert len(block) == min(PLAN_BLOCK, len(big_s) - lo)
+    _, counts = np.unique(np.c_[big_s, big_g], axis=0, return_counts=True)
+    assert len(counts) == 500 and (counts == 40).all()
+    assert np.array_equal(batch_of(starts[:3], goals[:3], 10)[0], np.tile(starts[:3], (3, 1)))
 
 
 def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
