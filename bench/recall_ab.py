@@ -4,13 +4,15 @@
 
 Each DIR is a finished workspace (for instance one kept by ``python bench/suite.py
 --keep``).  Its model and its evaluation's queries (the ends of every row of
-``reports/evaluate.parquet``, repeated to 20,000) are answered by ``Model.plan`` with the
+``reports/evaluate.parquet``, the whole set after itself to 20,000) are answered by ``Model.plan`` with the
 code of REV (``git archive``) and with the working tree's, each in a process of its own,
 the two alternating for ``--rounds`` rounds so that a neighbour's burst on the shared
 machine spoils both alike.  One row per workspace: the best batch rate of each at 2
-threads and at 1 thread, their ratios, and whether the answers agree: the same verdicts
-and the same experts, and the largest difference of a point (float32 rounding of
-reordered sums is expected; a change meant only to be faster must keep the verdicts).
+threads and at 1 thread, and of the evaluation's queries as one batch at 2 threads (a
+user's batch size: a few hard queries land in one thread's share or not), their
+ratios, and whether the answers agree: the same verdicts and the same experts, and the
+largest difference of a point (float32 rounding of reordered sums is expected; a
+change meant only to be faster must keep the verdicts).
 The last line is the rows as JSON.  Run it on a quiet machine.
 """
 
@@ -63,6 +65,13 @@ def child(code: Path, ws: Path, out: Path) -> None:
             model.plan(big_s, big_g)
             best = max(best, len(big_s) / (time.perf_counter() - t0))
         rates.append(best)
+    numba.set_num_threads(2)  # the evaluation's queries once, as one batch: a user's size,
+    best = 0.0  # where a few hard queries are spread over the threads or not
+    for _ in range(60):
+        t0 = time.perf_counter()
+        model.plan(starts, goals)
+        best = max(best, len(starts) / (time.perf_counter() - t0))
+    rates.append(best)
     np.savez(out, paths=paths, verified=verified, expert=expert, rates=np.array(rates))
 
 
@@ -85,7 +94,8 @@ def main() -> None:
         tmp = Path(tmp)
         export(args.against, tmp / "code-a")
         code = {"a": tmp / "code-a", "b": ROOT}
-        print(f"| workspace | {args.against} paths/s (2 threads / 1) | working tree | ratio 2 / 1 "
+        print(f"| workspace | {args.against} paths/s (2 threads / 1 / the set once) | working tree "
+              f"| ratio 2 / 1 / once "
               f"| same verdicts | same experts | largest point difference |")
         print("|---|---|---|---|---|---|---|")
         for ws in args.dirs:
@@ -94,7 +104,7 @@ def main() -> None:
                 print(f"| {ws.name} | no reports/evaluate.parquet: not a finished workspace |",
                       flush=True)
                 continue
-            best = {"a": np.zeros(2), "b": np.zeros(2)}
+            best = {"a": np.zeros(3), "b": np.zeros(3)}
             answers = {}
             failed = None
             for _ in range(args.rounds):
@@ -122,9 +132,9 @@ def main() -> None:
                    "same_experts": bool(np.array_equal(a["expert"], b["expert"])),
                    "max_point_diff": float(np.abs(a["paths"].astype(float) - b["paths"]).max())}
             rows.append(row)
-            print(f"| {ws.name} | {best['a'][0]:,.0f} / {best['a'][1]:,.0f} | "
-                  f"{best['b'][0]:,.0f} / {best['b'][1]:,.0f} | "
-                  f"{row['ratio'][0]:.2f} / {row['ratio'][1]:.2f} | {row['same_verdicts']} | "
+            print(f"| {ws.name} | {' / '.join(f'{r:,.0f}' for r in best['a'])} | "
+                  f"{' / '.join(f'{r:,.0f}' for r in best['b'])} | "
+                  f"{' / '.join(f'{r:.2f}' for r in row['ratio'])} | {row['same_verdicts']} | "
                   f"{row['same_experts']} | {row['max_point_diff']:.1e} |", flush=True)
     print(json.dumps(rows))
 

@@ -844,6 +844,12 @@ def _group_scratch(W, GW, n_experts, m1, dim):
             np.empty((GROUP, width), dtype=np.float32))
 
 
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
+def _group_rounds(use_gate, n_experts):
+    """How many tries :func:`_grouped_tries` makes: one per expert with a gate, else one."""
+    return n_experts if use_gate else 1
+
+
 @njit(cache=True, nogil=True, _nrt=False)
 def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, lo, hi, low,
                    high, box_lo, box_hi, sph_c, sph_r2, margin, out, chosen, verified, work,
@@ -888,7 +894,7 @@ def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
         active[q] = q
         verified[lo + q] = False
     n_active = nq
-    rounds = n_experts if use_gate else 1
+    rounds = _group_rounds(use_gate, n_experts)
     for rnd in range(rounds):
         if n_active == 0:
             break
@@ -980,27 +986,43 @@ def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
 
 @njit(cache=True, parallel=True)
 def _plan_many(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, low, high, box_lo,
-               box_hi, sph_c, sph_r2, margin, adaptive, stitch, out, chosen, verified):
+               box_hi, sph_c, sph_r2, margin, adaptive, stitch, threads, out, chosen, verified):
+    """``Model.plan``: the grouped tries block by block in parallel, then the queries they
+    left (every query without them) one at a time, dealt to the threads in turn (the
+    k-th left to thread k mod T): those few queries (mixes, later tries, stitches) take
+    most of a hard layout's time, and a thread's contiguous share of them left the other
+    thread idle (pillars2d-s1, a batch of its 500 queries: four of its five stitched
+    ones among its first 256).  ``threads``: numba's thread count (``get_num_threads`` called
+    in here would keep the kernel out of numba's cache)."""
     n = starts.shape[0]
     m = out.shape[1]
     dim = starts.shape[1]
     n_blocks = (n + PLAN_BLOCK - 1) // PLAN_BLOCK
-    grouped = ((use_gate or n_experts == 1) and adaptive and _straightens(margin, low, high)
-               and depth >= 1)
-    for blk in prange(n_blocks):
+    grouped = (use_gate or n_experts == 1) and adaptive and _straightens(margin, low, high)
+    tried = 0
+    if grouped:
+        tried = _group_rounds(use_gate, n_experts)
+        for blk in prange(n_blocks):
+            lo, hi = blk * PLAN_BLOCK, min(n, (blk + 1) * PLAN_BLOCK)
+            _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, lo, hi,
+                           low, high, box_lo, box_hi, sph_c, sph_r2, margin, out, chosen,
+                           verified, _scratch(W, GW, n_experts, m, dim),
+                           _group_scratch(W, GW, n_experts, m, dim))
+    left = np.empty(n, dtype=np.int64)
+    n_left = 0
+    for i in range(n):
+        if not (grouped and verified[i]):
+            left[n_left] = i
+            n_left += 1
+    if n_left == 0:  # the usual batch of an easy layout: no second parallel region (~10 us)
+        return
+    n_threads = min(max(threads, 1), n_left)
+    for t in prange(n_threads):
         cand = np.empty((n_experts, m, dim), dtype=np.float32)
         work = _scratch(W, GW, n_experts, m, dim)
         swork = _stitch_scratch(n_experts, m, dim)
-        lo, hi = blk * PLAN_BLOCK, min(n, (blk + 1) * PLAN_BLOCK)
-        tried = 0
-        if grouped:
-            tried = _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
-                                   lo, hi, low, high, box_lo, box_hi, sph_c, sph_r2, margin,
-                                   out, chosen, verified, work,
-                                   _group_scratch(W, GW, n_experts, m, dim))
-        for i in range(lo, hi):
-            if grouped and verified[i]:
-                continue
+        for k in range(t, n_left, n_threads):
+            i = left[k]
             e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i],
                             low, high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand,
                             out[i], work, tried)

@@ -278,9 +278,12 @@ class Model:
         need the same network at a level go through it at once, its weights read once for
         the four.  Each query's sums run in the same order as in :meth:`plan_one`, so the
         answers are the same bits.  What follows the tries (mixes, stitches) runs one
-        query at a time.  Measured side by side on the suite's 15 kept models (``python
-        bench/recall_ab.py``): 1.22-1.74 times the batch rate of one query at a time.
+        query at a time, those queries dealt to the threads in turn.  Measured side by
+        side on the suite's 15 kept models (``python bench/recall_ab.py``, batches of
+        distinct queries): 1.17-1.75 times the batch rate of one query at a time.
         """
+        import numba
+
         from .fastpath import _plan_many
 
         s, g = self._check_batch(starts, goals)
@@ -291,7 +294,8 @@ class Model:
         if n:
             _plan_many(*self._nets, *self._gate, self._use_gate, self.experts,
                        self.m_e, self.depth, s, g, *self.obstacles.args(), self.margin,
-                       bool(adaptive), bool(stitch), out, chosen, verified)
+                       bool(adaptive), bool(stitch), numba.get_num_threads(), out, chosen,
+                       verified)
         return out, verified, chosen
 
     def _one_args(self, adaptive: bool, stitch: bool):
