@@ -866,8 +866,8 @@ def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
     out[i] holds it, chosen[i] its expert and verified[i] is True, as :func:`_answer`
     would return them, to the bit (a query's sums are the same whichever kernel computes
     them, and a level's spans depend only on the levels above).  For the others
-    verified[i] is False and out[i] holds scratch; returns how many tries they had, for
-    :func:`_answer` (``tried``) to go on from.  Only with a gate or one expert, and where
+    verified[i] is False and out[i] holds scratch; they had :func:`_group_rounds` tries,
+    for :func:`_answer` (``tried``) to go on from.  Only with a gate or one expert, and where
     recall straightens (:func:`_straightens`)."""
     h0, h1, x = work[0], work[1], work[2]
     pts64, open_, orders, keys, active, items, by_net, count, xg, h0g, h1g, yg = gwork
@@ -981,7 +981,6 @@ def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
                 active[still] = q
                 still += 1
         n_active = still
-    return rounds
 
 
 @njit(cache=True, parallel=True)
