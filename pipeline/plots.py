@@ -103,20 +103,30 @@ def _draw_env_2d(ax, env):
 MAX_SHAPE = 4.0  # a 2D plot's axes are at most this many times wider than tall, or taller
 
 
-def _stretch(env) -> float:
-    """The 2D axes' aspect (a y unit's length over an x unit's): 1, to scale, unless the
-    bounds are more than MAX_SHAPE times wider than tall (or taller than wide); then the
-    short axis is stretched to that shape, or a 20:1 corridor would be a line."""
-    w = env.bounds.high[0] - env.bounds.low[0]
-    h = env.bounds.high[1] - env.bounds.low[1]
-    shape = h / w
-    return min(max(shape, 1 / MAX_SHAPE), MAX_SHAPE) / shape
-
-
 def _drawn_shape(env) -> float:
-    """Height over width of the 2D axes as drawn (within [1 / MAX_SHAPE, MAX_SHAPE])."""
-    return _stretch(env) * ((env.bounds.high[1] - env.bounds.low[1])
-                            / (env.bounds.high[0] - env.bounds.low[0]))
+    """Height over width of the 2D axes as drawn: the bounds' own, to scale, unless they
+    are more than MAX_SHAPE times wider than tall (or taller than wide); then the short
+    axis is stretched to that shape, or a 20:1 corridor would be a line."""
+    return min(max(_bounds_shape(env), 1 / MAX_SHAPE), MAX_SHAPE)
+
+
+def _bounds_shape(env) -> float:
+    return ((env.bounds.high[1] - env.bounds.low[1])
+            / (env.bounds.high[0] - env.bounds.low[0]))
+
+
+def _stretch(env) -> float:
+    """The 2D axes' aspect (a y unit's length over an x unit's): 1 unless stretched."""
+    return _drawn_shape(env) / _bounds_shape(env)
+
+
+def _figure_size(shape: float, square: float, side: float, margin: float) -> tuple:
+    """Width and height in inches of a figure (or panel) for axes ``shape`` times as tall
+    as wide: ``square`` by ``square`` within 1:2 to 2:1, else the long side ``side`` and
+    the short side to scale plus ``margin`` (room for a legend or titles)."""
+    if 0.5 <= shape <= 2:
+        return square, square
+    return (side, side * shape + margin) if shape < 1 else (side / shape + margin, side)
 
 
 def _stretch_note(env) -> str:
@@ -164,8 +174,7 @@ def paths_plot(target: Path, env, recalled: np.ndarray, rrt: list, collided: np.
         shape = _drawn_shape(env)
         square = 0.5 <= shape <= 2
         # far from square: the long side 9 in, the legend below the axes
-        fig = Figure(figsize=(6.4, 6.4) if square else
-                     (9, 9 * shape + 1.5) if shape < 1 else (9 / shape + 1.5, 9))
+        fig = Figure(figsize=_figure_size(shape, 6.4, 9, 1.5))
         ax = fig.subplots()
         _draw_env_2d(ax, env)
         title += _stretch_note(env)
@@ -206,8 +215,7 @@ def midpoints_plot(target: Path, env, true_pts: np.ndarray, recalled_pts: np.nda
     cols = min(k, 4)
     rows = int(np.ceil(k / cols))
     shape = _drawn_shape(env) if env.dimension == 2 else 1.0
-    pw, ph = (3.4, 3.4) if 0.5 <= shape <= 2 else (4.6, 4.6 * shape + 0.7) if shape < 1 else \
-        (4.6 / shape + 0.7, 4.6)  # a panel: square, or the environment's drawn shape
+    pw, ph = _figure_size(shape, 3.4, 4.6, 0.7)  # a panel: square, or the drawn shape
     fig = Figure(figsize=(pw * cols, ph * rows))
     axes = fig.subplots(rows, cols, squeeze=False)
     for net in range(k):
