@@ -54,24 +54,25 @@ def child(code: Path, ws: Path, out: Path) -> None:
     model = load_model(ws / "models" / "lmln")
     starts, goals = eval_queries(ws, model.dim)
     paths, verified, expert = model.plan(starts, goals)
+
+    def best_rate(s, g, times):
+        best = 0.0
+        for _ in range(times):
+            t0 = time.perf_counter()
+            model.plan(s, g)
+            best = max(best, len(s) / (time.perf_counter() - t0))
+        return best
+
     big_s, big_g = tiled(starts, goals, BATCH)
     rates = []
     for threads in (2, 1):
         numba.set_num_threads(threads)
         model.plan(big_s[:1000], big_g[:1000])
-        best = 0.0
-        for _ in range(10):
-            t0 = time.perf_counter()
-            model.plan(big_s, big_g)
-            best = max(best, len(big_s) / (time.perf_counter() - t0))
-        rates.append(best)
-    numba.set_num_threads(2)  # the evaluation's queries once, as one batch: a user's size,
-    best = 0.0  # where a few hard queries are spread over the threads or not
-    for _ in range(60):
-        t0 = time.perf_counter()
-        model.plan(starts, goals)
-        best = max(best, len(starts) / (time.perf_counter() - t0))
-    rates.append(best)
+        rates.append(best_rate(big_s, big_g, 10))
+    # the evaluation's queries once, as one batch: a user's size, where a few hard queries
+    # are spread over the threads or not
+    numba.set_num_threads(2)
+    rates.append(best_rate(starts, goals, 60))
     np.savez(out, paths=paths, verified=verified, expert=expert, rates=np.array(rates))
 
 
