@@ -41,6 +41,7 @@ MAX_MIXES = 64  # choices of experts above the last expert level that _mixed tri
 PLAN_BLOCK = 64  # queries per block of _plan_many: each block allocates its scratch once
 MIXED = -1  # the expert of an answer that mixes the experts' top levels (_mixed)
 STITCHED = -2  # the expert of an answer stitched from two halves (_stitch)
+PENDING = -3  # _answer found no clear path and left its full pass to _unanswered (full=False)
 LANES = 8  # floats per vector of _layer (256 bits: AVX2, or two NEON registers)
 RUN = 4  # vectors of outputs that _layer accumulates at once (32 outputs)
 GROUP = 4  # queries that _layer_g runs through one network at once
@@ -348,6 +349,30 @@ def _span_free(pts, pts64, lo, hi, low, high, box_lo, box_hi, sph_c, sph_r2):
     return not _segments_hit(pts64, lo, hi, 1, box_lo, box_hi, sph_c, sph_r2)
 
 
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
+def _points_blocked(pts, span, pts64, low, high, box_lo, box_hi):
+    """Is a point pts[k * span] (0 < k * span < last) outside the bounds or in a box?  Each
+    ends a segment of :func:`_mixed`, whose exact check (:func:`_span_free`) then fails
+    for every completion of it: outside the bounds by the same comparisons; in a box (a
+    closed set) because the slab test of a segment ending at a point in the box meets
+    it at t = 1 (rounding is monotone: the difference of two float32 values is exact in
+    float64), so a choice with such a point is passed over with the answers unchanged.
+    Spheres are left to the exact check (its closest-point test rounds otherwise).
+    pts64's first two rows are scratch."""
+    dim = pts.shape[1]
+    for t in range(span, pts.shape[0] - 1, span):
+        for c in range(dim):
+            v = pts[t, c]
+            if not (low[c] <= v <= high[c]):  # NaN too
+                return True
+            pts64[0, c] = v
+            pts64[1, c] = v
+        if box_lo.shape[0] and _segments_hit(pts64, 0, 1, 1, box_lo, box_hi, box_lo[:0],
+                                             box_lo[:0, 0]):
+            return True
+    return False
+
+
 @njit(cache=True, nogil=True, _nrt=False)
 def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, high, box_lo,
            box_hi, sph_c, sph_r2, max_combos, margin, adaptive, open_):
@@ -383,6 +408,8 @@ def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, 
             ia = (node - (1 << level)) * step
             _node_point(W, b, _net_of(node, e, n_experts, m_e), ia, ia + step, ia + step // 2,
                         pts, x, h0, h1)
+        if _points_blocked(pts, span, pts64, low, high, box_lo, box_hi):
+            continue
         clear = True
         for sgi in range(n_seg):
             lo = sgi * span
@@ -644,7 +671,7 @@ def _copy_ends(cand, out):
 
 @njit(cache=True, nogil=True, _nrt=False)
 def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
-            box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work, tried=0):
+            box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work, tried=0, full=True):
     """Answer one query into out (m, dim); returns (chosen expert, verified).
 
     The experts are tried in the order of the gate's scores (the expert it expects
@@ -666,7 +693,15 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     ``work``: the scratch arrays of :func:`_scratch`, reused query after query (each
     array allocated per query cost about 0.05 us).  ``tried``: how many of the first
     adaptive tries are known not to be clear (:func:`_grouped_tries` made them): they
-    are passed over, and everything else is as without it."""
+    are passed over, and everything else is as without it.
+
+    ``full`` False (where recall straightens): after the adaptive tries and the mix, the
+    full pass is left out, as it cannot find what they missed (a full candidate that is
+    clear makes the same expert's adaptive one clear: the adaptive one is its segments
+    where a span was recalled and, where one was straightened, a chord that clears every
+    obstacle by the margin).  Only the experts' level-1 points are recalled into cand
+    (:func:`_stitch` splits at them) and (PENDING, False) returned, out holding scratch:
+    :func:`_full_pass` then gives the unverified answer where it is needed."""
     h0, h1, x, pts64, open_, keys, order = work
     dim = start.shape[0]
     m = 1 << depth
@@ -709,21 +744,15 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
                                     h0, h1, low, high, box_lo, box_hi, sph_c, sph_r2, MAX_MIXES,
                                     margin, True, open_):
             return MIXED, True
+        if not full:
+            for e in range(n_experts):
+                _recall_levels(W, b, e, n_experts, m_e, depth, 1, 1, cand[e], x, h0, h1)
+            return PENDING, False
         top = 0  # straightened spans overwrote recalled points: the full pass redoes them
-    best = order[0]
-    best_len = np.inf
-    for r in range(n_experts):
-        e = order[r]
-        _recall_levels(W, b, e, n_experts, m_e, depth, top + 1, depth, cand[e], x, h0, h1)
-        for v in range(m + 1):
-            for c in range(dim):
-                pts64[v, c] = cand[e, v, c]
-        if _path_free(pts64, low, high, box_lo, box_hi, sph_c, sph_r2):
-            _copy_path(cand, e, out)
-            return e, True
-        length = _length(cand[e])
-        if length < best_len:
-            best, best_len = e, length
+    best, ok = _full_pass(W, b, order, n_experts, m_e, depth, top + 1, cand, out, pts64, x, h0,
+                          h1, low, high, box_lo, box_hi, sph_c, sph_r2)
+    if ok:
+        return best, True
     _copy_ends(cand, out)
     if not adaptive and n_experts > 1 and _mixed(W, b, order, n_experts, m_e, depth, levels,
                                                  out, pts64, x, h0, h1, low, high, box_lo,
@@ -734,11 +763,35 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     return best, False
 
 
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
+def _full_pass(W, b, order, n_experts, m_e, depth, lvl_from, cand, out, pts64, x, h0, h1, low,
+               high, box_lo, box_hi, sph_c, sph_r2):
+    """Every expert's full hierarchy (levels lvl_from..depth recalled into cand), in
+    ``order``: (e, True) with out = cand[e] for the first that is exactly clear, else (the
+    shortest one, False), out unchanged."""
+    m1, dim = out.shape
+    best = order[0]
+    best_len = np.inf
+    for r in range(n_experts):
+        e = order[r]
+        _recall_levels(W, b, e, n_experts, m_e, depth, lvl_from, depth, cand[e], x, h0, h1)
+        for v in range(m1):
+            for c in range(dim):
+                pts64[v, c] = cand[e, v, c]
+        if _path_free(pts64, low, high, box_lo, box_hi, sph_c, sph_r2):
+            _copy_path(cand, e, out)
+            return e, True
+        length = _length(cand[e])
+        if length < best_len:
+            best, best_len = e, length
+    return best, False
+
+
 @njit(cache=True, nogil=True, _nrt=False)
 def _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
             box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work, swork):
     """After :func:`_answer` found no clear path for start -> goal (``cand`` then holds
-    every expert's full candidate): split the query at a network's midpoint and answer
+    at least every expert's level-1 point): split the query at a network's midpoint and answer
     each half afresh, as a query of its own, one level shallower (2^(d-1) + 1 points
     each, so the stitched path has the 2^d + 1 points of any answer).  The midpoints
     are the experts' level-1 points, in the order the experts were tried; a midpoint
@@ -747,9 +800,13 @@ def _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     shorter query, whose route is less often ambiguous than the whole one's.  True (out
     holds the stitched path, checked exactly, half by half) or False (out unchanged).
 
-    ``swork``: :func:`_stitch_scratch`.  Depth 2 or more (a half of depth 1 at least).
+    ``swork``: :func:`_stitch_scratch` (its last array keeps the outer order of the experts:
+    :func:`_unanswered` reads it after a stitch that fails).  Depth 2 or more (a half of
+    depth 1 at least).
 
-    Each half gets the whole of :func:`_answer`, mix and full pass included: measured on
+    Each half gets the whole of :func:`_answer`, mix included (the full pass too where
+    recall does not straighten; where it does, the full pass cannot answer what the
+    adaptive tries missed, see ``full`` there, and is left out): measured on
     12 kept models with unanswered queries, halves with the candidates' first pass only
     answered 0.2-1.8 points fewer queries (clutter3d 98.2% against 99.0%, a 3D slab
     88.8% against 90.6%), for a query that still fails costing 0.9-1.6 times its
@@ -786,10 +843,12 @@ def _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
             continue
         mid = cand[e, half]
         if not _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth - 1, start, mid, low, high,
-                       box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand2, first, hwork)[1]:
+                       box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand2, first, hwork,
+                       0, False)[1]:
             continue
         if not _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth - 1, mid, goal, low, high,
-                       box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand2, second, hwork)[1]:
+                       box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand2, second, hwork,
+                       0, False)[1]:
             continue
         for v in range(half + 1):
             for c in range(dim):
@@ -808,23 +867,46 @@ def _stitch_scratch(n_experts, m1, dim):
             np.empty((h1, dim), dtype=np.float32), np.empty(n_experts, dtype=np.int64))
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _unanswered(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
+                box_hi, sph_c, sph_r2, margin, adaptive, e, cand, out, work, swork):
+    """After :func:`_answer` (``full`` False) returned (e, False): :func:`_stitch` (expert
+    STITCHED), and where that fails too, the unverified answer of the full pass that
+    :func:`_answer` left out (e PENDING).  The full pass comes last, where nothing was
+    clear: where recall straightens it cannot answer what the adaptive tries missed
+    (``full`` in :func:`_answer`), so the answers are those of the full pass made before
+    the stitch, and a query that the stitch answers costs no full pass (pillars2d-s1:
+    8 experts x 31 networks, of a 450 us query).  ``swork``: :func:`_stitch_scratch`."""
+    if _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
+               box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work, swork):
+        return STITCHED, True
+    if e != PENDING:
+        return e, False
+    order = swork[3] if depth >= 2 else work[6]  # the halves reordered work's (_stitch)
+    best, ok = _full_pass(W, b, order, n_experts, m_e, depth, 2, cand, out, work[3], work[2],
+                          work[0], work[1], low, high, box_lo, box_hi, sph_c, sph_r2)
+    if not ok:
+        _copy_path(cand, best, out)
+    return best, ok
+
+
 @njit(cache=True, nogil=True)
 def _plan_one(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends, low, high, box_lo, box_hi,
               sph_c, sph_r2, margin, adaptive, stitch, out):
     """One query, ``ends`` (2, dim) its start and goal: :func:`_answer`, then where it found
-    no clear path and ``stitch`` is set, :func:`_stitch` (expert STITCHED).  Few
-    arguments, as each array costs the call's dispatch about 0.12 us; the stitch's
-    scratch is allocated only for a query that needs it."""
+    no clear path and ``stitch`` is set, :func:`_unanswered`.  Few arguments, as each array
+    costs the call's dispatch about 0.12 us; the stitch's scratch is allocated only for
+    a query that needs it."""
     cand = np.empty((n_experts, out.shape[0], out.shape[1]), dtype=np.float32)
     work = _scratch(W, GW, n_experts, out.shape[0], out.shape[1])
     e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low, high,
-                    box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work)
-    if not ok and stitch:
-        if _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low, high,
-                   box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work,
-                   _stitch_scratch(n_experts, out.shape[0], out.shape[1])):
-            return STITCHED, True
-    return e, ok
+                    box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work, 0,
+                    not stitch)
+    if ok or not stitch:
+        return e, ok
+    return _unanswered(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low,
+                       high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, e, cand, out,
+                       work, _stitch_scratch(n_experts, out.shape[0], out.shape[1]))
 
 
 @njit(cache=True, nogil=True)
@@ -1024,12 +1106,11 @@ def _plan_many(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, low
             i = left[k]
             e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i],
                             low, high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand,
-                            out[i], work, tried)
-            if not ok and stitch and _stitch(
-                    W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i], low,
-                    high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out[i], work,
-                    swork):
-                e, ok = STITCHED, True
+                            out[i], work, tried, not stitch)
+            if not ok and stitch:
+                e, ok = _unanswered(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i],
+                                    goals[i], low, high, box_lo, box_hi, sph_c, sph_r2, margin,
+                                    adaptive, e, cand, out[i], work, swork)
             chosen[i] = e
             verified[i] = ok
 

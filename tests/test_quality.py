@@ -431,6 +431,11 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     kept = chosen != -2
     assert np.array_equal(plain[0][kept], out[kept]) and np.array_equal(plain[2][kept], chosen[kept])
     assert not plain[1][~kept].any()
+    # the same with the adaptive recall, whose full pass comes after the stitch where one is
+    # tried (fastpath._unanswered) and in its place without: an answer of its own where no
+    # stitch was made (the unanswered ones included), and none that the stitch took over
+    assert _assert_stitch_takes_only_unanswered(model, s, g) + \
+        _assert_stitch_takes_only_unanswered(bare, s, g) > 0  # the full pass came last
     # the order of the tries, as Model.try_order reports it: the answer is the first clear
     # candidate in that order (with and without a gate)
     _assert_first_clear_in_try_order(model, s, g, free, chosen)
@@ -448,6 +453,21 @@ def test_compiled_plan_matches_blas_candidates_and_one_query_at_a_time(ws2d):
     order = twin.try_order(s, g)
     assert (np.argmax(order == 0, axis=1) < np.argmax(order == 1, axis=1)).all()
     assert not (twin.plan(s, g, adaptive=False)[2] == 1).any()
+
+
+def _assert_stitch_takes_only_unanswered(model, s, g):
+    """Model.plan with stitching (the default) against stitch=False: the same answer, to the
+    bit, wherever no stitch was made, and a stitch only where there was no verified answer.
+    Returns how many queries neither answered."""
+    out, verified, chosen = model.plan(s, g)
+    plain, plain_ok, plain_e = model.plan(s, g, stitch=False)
+    kept = chosen != STITCHED
+    assert np.array_equal(out[kept], plain[kept]) and np.array_equal(verified[kept], plain_ok[kept])
+    assert np.array_equal(chosen[kept], plain_e[kept]) and not plain_ok[~kept].any()
+    for i in np.flatnonzero(~verified)[:5]:
+        one, ok = model.plan_one(s[i], g[i])
+        assert not ok and np.array_equal(one, out[i])
+    return int((~verified).sum())
 
 
 def _assert_first_clear_in_try_order(model, s, g, free, chosen):
@@ -646,6 +666,59 @@ def test_recall_stitches_two_halves_where_no_candidate_is_clear(inflation):
     assert np.allclose(model.recall(s, g)[0], cand) and np.allclose(model.recall_one(s[0], g[0]), cand)
     full, full_ok, full_e = model.plan(s, g, adaptive=False)
     assert full_ok[0] and full_e[0] == STITCHED and np.allclose(full[0, 3], [0.45, 0.75])
+    # a box on the stitched path's first quarter point too: nothing is clear, and the answer
+    # is the full hierarchy's candidate, unverified, from the full pass that comes after the
+    # stitch (fastpath._unanswered), as from the one in its place without stitching
+    spec = env.to_json()
+    spec["obstacles"] = spec["obstacles"] + [{"box": {"low": [-0.5, 0.7], "high": [-0.4, 0.8]}}]
+    blocked = Model(2, 2, np.full(2, -1.0), np.full(2, 1.0), layers, card={},
+                    env_json=json.dumps(parse_env(spec).to_json()))
+    for adaptive in (True, False):
+        for stitch in (True, False):
+            out, ok, chosen = blocked.plan(s, g, adaptive=adaptive, stitch=stitch)
+            assert not ok[0] and chosen[0] == 0 and np.array_equal(out[0], cand.astype(np.float32))
+            one, one_ok = blocked.plan_one(s[0], g[0], adaptive=adaptive, stitch=stitch)
+            assert not one_ok and np.array_equal(one, out[0])
+
+
+def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
+    """fastpath._points_blocked (a mix's points outside the bounds or in a box: the choice
+    is passed over) says so only where the exact check of every segment ending at that
+    point fails: points inside boxes, on their faces and corners, outside the bounds or
+    NaN, each the end of segments from many directions, some of them just outside."""
+    from pipeline.fastpath import _points_blocked, _segments_hit
+
+    rng = np.random.default_rng(5)
+    for dim in (2, 3, 4):
+        box_lo = np.sort(rng.uniform(-0.8, 0.8, (6, 2, dim)), axis=1)[:, 0]
+        box_hi = box_lo + rng.uniform(0.05, 0.4, (6, dim))
+        low, high = np.full(dim, -1.0), np.full(dim, 1.0)
+        blocked = 0
+        for trial in range(400):
+            o = rng.integers(6)
+            u = rng.uniform(-0.2, 1.2, dim)  # inside, outside, and (clipped) on faces
+            if trial % 3 == 0:
+                u = np.clip(np.round(u), 0, 1)  # a corner
+            p = (box_lo[o] + np.clip(u, 0, 1) * (box_hi[o] - box_lo[o]) if trial % 2 else
+                 rng.uniform(-1.1, 1.1, dim))
+            if trial % 50 == 7:
+                p[rng.integers(dim)] = np.nan
+            p = p.astype(np.float32)
+            pts = np.stack([rng.uniform(-1, 1, dim), p, rng.uniform(-1, 1, dim)]).astype(np.float32)
+            got = _points_blocked(pts, 1, np.empty((3, dim)), low, high, box_lo, box_hi)
+            if not got:
+                continue
+            blocked += 1
+            for _ in range(20):  # segments from anywhere (near the point too) ending at it
+                a = (p + rng.normal(0, 10.0 ** rng.uniform(-6, 0), dim)).astype(np.float32)
+                seg = np.stack([a, p]).astype(np.float64)
+                out_of_bounds = not ((low <= p) & (p <= high)).all()
+                assert out_of_bounds or _segments_hit(seg, 0, 1, 1, box_lo, box_hi,
+                                                      np.empty((0, dim)), np.empty(0)), (dim, p, a)
+        assert blocked > 100
+        # a point in no box and inside the bounds is not blocked
+        free = np.array([[-1.0] * dim, [0.99] * dim, [1.0] * dim], np.float32)
+        assert not _points_blocked(free, 1, np.empty((3, dim)), low, high, box_lo[:0], box_hi[:0])
 
 
 @pytest.mark.parametrize("first, box_on_m1", [(0, False), (1, False), (1, True)])
