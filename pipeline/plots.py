@@ -120,11 +120,16 @@ def _stretch(env) -> float:
     return _drawn_shape(env) / _bounds_shape(env)
 
 
+def _near_square(shape: float) -> bool:
+    """Are axes ``shape`` times as tall as wide drawn square (within 1:2 to 2:1)?"""
+    return 0.5 <= shape <= 2
+
+
 def _figure_size(shape: float, square: float, side: float, margin: float) -> tuple:
     """Width and height in inches of a figure (or panel) for axes ``shape`` times as tall
-    as wide: ``square`` by ``square`` within 1:2 to 2:1, else the long side ``side`` and
-    the short side to scale plus ``margin`` (room for a legend or titles)."""
-    if 0.5 <= shape <= 2:
+    as wide: ``square`` by ``square`` where :func:`_near_square`, else the long side
+    ``side`` and the short side to scale plus ``margin`` (room for a legend or titles)."""
+    if _near_square(shape):
         return square, square
     return (side, side * shape + margin) if shape < 1 else (side / shape + margin, side)
 
@@ -172,7 +177,7 @@ def paths_plot(target: Path, env, recalled: np.ndarray, rrt: list, collided: np.
     square = True
     if env.dimension == 2:
         shape = _drawn_shape(env)
-        square = 0.5 <= shape <= 2
+        square = _near_square(shape)
         # far from square: the long side 9 in, the legend below the axes
         fig = Figure(figsize=_figure_size(shape, 6.4, 9, 1.5))
         ax = fig.subplots()
