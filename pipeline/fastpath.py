@@ -350,6 +350,21 @@ def _span_free(pts, pts64, lo, hi, low, high, box_lo, box_hi, sph_c, sph_r2):
 
 
 @njit(cache=True, nogil=True, inline="always", _nrt=False)
+def _point_blocked(v, pts64, low, high, box_lo, box_hi, sph_c, sph_r2):
+    """Is the point v (a row of float32) outside the bounds (NaN too) or in an obstacle?
+    In an obstacle by the exact check's own test of the segment from v to itself (on
+    pts64's first two rows, overwritten)."""
+    for c in range(v.shape[0]):
+        if not (low[c] <= v[c] <= high[c]):  # NaN too
+            return True
+        pts64[0, c] = v[c]
+        pts64[1, c] = v[c]
+    if box_lo.shape[0] == 0 and sph_c.shape[0] == 0:
+        return False
+    return _segments_hit(pts64, 0, 1, 1, box_lo, box_hi, sph_c, sph_r2)
+
+
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _points_blocked(pts, span, pts64, low, high, box_lo, box_hi):
     """Is a point pts[k * span] (0 < k * span < last) outside the bounds or in a box?  Each
     ends a segment of :func:`_mixed`, whose exact check (:func:`_span_free`) then fails
@@ -359,16 +374,8 @@ def _points_blocked(pts, span, pts64, low, high, box_lo, box_hi):
     float64), so a choice with such a point is passed over with the answers unchanged.
     Spheres are left to the exact check (its closest-point test rounds otherwise).
     pts64's first two rows are scratch."""
-    dim = pts.shape[1]
     for t in range(span, pts.shape[0] - 1, span):
-        for c in range(dim):
-            v = pts[t, c]
-            if not (low[c] <= v <= high[c]):  # NaN too
-                return True
-            pts64[0, c] = v
-            pts64[1, c] = v
-        if box_lo.shape[0] and _segments_hit(pts64, 0, 1, 1, box_lo, box_hi, box_lo[:0],
-                                             box_lo[:0, 0]):
+        if _point_blocked(pts[t], pts64, low, high, box_lo, box_hi, box_lo[:0], box_lo[:0, 0]):
             return True
     return False
 
@@ -833,13 +840,8 @@ def _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
             if same:
                 usable = False
                 break
-        for c in range(dim):
-            v = cand[e, half, c]
-            if not (low[c] <= v <= high[c]):  # NaN too
-                usable = False
-            pts64[0, c] = v
-            pts64[1, c] = v
-        if not usable or _segments_hit(pts64, 0, 1, 1, box_lo, box_hi, sph_c, sph_r2):
+        if not usable or _point_blocked(cand[e, half], pts64, low, high, box_lo, box_hi, sph_c,
+                                        sph_r2):
             continue
         mid = cand[e, half]
         if not _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth - 1, start, mid, low, high,

@@ -683,10 +683,11 @@ def test_recall_stitches_two_halves_where_no_candidate_is_clear(inflation):
 
 def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
     """fastpath._points_blocked (a mix's points outside the bounds or in a box: the choice
-    is passed over) says so only where the exact check of every segment ending at that
-    point fails: points inside boxes, on their faces and corners, outside the bounds or
-    NaN, each the end of segments from many directions, some of them just outside."""
-    from pipeline.fastpath import _points_blocked, _segments_hit
+    is passed over) says so exactly where a point is outside the bounds (or NaN) or in a
+    closed box, and only where the exact check of every segment ending at that point
+    fails: points inside boxes, on their faces and corners, outside the bounds or NaN,
+    each the end of segments from many directions, some of them just outside."""
+    from pipeline.fastpath import _point_blocked, _points_blocked, _segments_hit
 
     rng = np.random.default_rng(5)
     for dim in (2, 3, 4):
@@ -706,6 +707,9 @@ def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
             p = p.astype(np.float32)
             pts = np.stack([rng.uniform(-1, 1, dim), p, rng.uniform(-1, 1, dim)]).astype(np.float32)
             got = _points_blocked(pts, 1, np.empty((3, dim)), low, high, box_lo, box_hi)
+            in_bounds = bool(((low <= p) & (p <= high)).all())  # False for NaN
+            in_box = bool(((box_lo <= p) & (p <= box_hi)).all(axis=1).any())  # closed boxes
+            assert got == (not in_bounds or in_box), (dim, p)
             if not got:
                 continue
             blocked += 1
@@ -719,6 +723,23 @@ def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
         # a point in no box and inside the bounds is not blocked
         free = np.array([[-1.0] * dim, [0.99] * dim, [1.0] * dim], np.float32)
         assert not _points_blocked(free, 1, np.empty((3, dim)), low, high, box_lo[:0], box_hi[:0])
+        # the stitch's test of a midpoint (fastpath._point_blocked) adds spheres: a point
+        # well inside one is blocked, one well outside every sphere and box is not
+        sph_c, sph_r2 = rng.uniform(-0.8, 0.8, (4, dim)), rng.uniform(0.01, 0.09, 4)
+        seen = [0, 0]
+        for trial in range(400):
+            j = rng.integers(4)  # every other point near a sphere, inside or just outside
+            p = (sph_c[j] + rng.uniform(-1.5, 1.5, dim) * np.sqrt(sph_r2[j] / dim) if trial % 2
+                 else rng.uniform(-1, 1, dim)).astype(np.float32)
+            d2 = ((p - sph_c) ** 2).sum(axis=1)
+            if (np.abs(d2 - sph_r2) < 1e-4).any():
+                continue  # on a sphere's surface: rounding decides
+            in_box = bool(((box_lo <= p) & (p <= box_hi)).all(axis=1).any())
+            want = in_box or bool((d2 < sph_r2).any())
+            got = _point_blocked(p, np.empty((2, dim)), low, high, box_lo, box_hi, sph_c, sph_r2)
+            assert got == want, (dim, p)
+            seen[want] += 1
+        assert min(seen) > 20
 
 
 @pytest.mark.parametrize("first, box_on_m1", [(0, False), (1, False), (1, True)])
