@@ -689,6 +689,9 @@ def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
     each the end of segments from many directions, some of them just outside."""
     from pipeline.fastpath import _point_blocked, _points_blocked, _segments_hit
 
+    def inside(p, lo, hi):  # in the closed box lo..hi (rows: any of several boxes); NaN is not
+        return bool(((lo <= p) & (p <= hi)).all(axis=-1).any())
+
     rng = np.random.default_rng(5)
     for dim in (2, 3, 4):
         box_lo = np.sort(rng.uniform(-0.8, 0.8, (6, 2, dim)), axis=1)[:, 0]
@@ -707,17 +710,15 @@ def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
             p = p.astype(np.float32)
             pts = np.stack([rng.uniform(-1, 1, dim), p, rng.uniform(-1, 1, dim)]).astype(np.float32)
             got = _points_blocked(pts, 1, np.empty((3, dim)), low, high, box_lo, box_hi)
-            in_bounds = bool(((low <= p) & (p <= high)).all())  # False for NaN
-            in_box = bool(((box_lo <= p) & (p <= box_hi)).all(axis=1).any())  # closed boxes
-            assert got == (not in_bounds or in_box), (dim, p)
+            in_bounds = inside(p, low, high)
+            assert got == (not in_bounds or inside(p, box_lo, box_hi)), (dim, p)
             if not got:
                 continue
             blocked += 1
             for _ in range(20):  # segments from anywhere (near the point too) ending at it
                 a = (p + rng.normal(0, 10.0 ** rng.uniform(-6, 0), dim)).astype(np.float32)
                 seg = np.stack([a, p]).astype(np.float64)
-                out_of_bounds = not ((low <= p) & (p <= high)).all()
-                assert out_of_bounds or _segments_hit(seg, 0, 1, 1, box_lo, box_hi,
+                assert not in_bounds or _segments_hit(seg, 0, 1, 1, box_lo, box_hi,
                                                       np.empty((0, dim)), np.empty(0)), (dim, p, a)
         assert blocked > 100
         # a point in no box and inside the bounds is not blocked
@@ -734,8 +735,8 @@ def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
             d2 = ((p - sph_c) ** 2).sum(axis=1)
             if (np.abs(d2 - sph_r2) < 1e-4).any():
                 continue  # on a sphere's surface: rounding decides
-            in_box = bool(((box_lo <= p) & (p <= box_hi)).all(axis=1).any())
-            want = in_box or bool((d2 < sph_r2).any())
+            want = (not inside(p, low, high) or inside(p, box_lo, box_hi)
+                    or bool((d2 < sph_r2).any()))
             got = _point_blocked(p, np.empty((2, dim)), low, high, box_lo, box_hi, sph_c, sph_r2)
             assert got == want, (dim, p)
             seen[want] += 1
