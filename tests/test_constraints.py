@@ -64,7 +64,7 @@ def test_the_lock_is_closed_over_the_installed_requirements():
         if key in seen:
             continue
         seen.add(key)
-        if canonicalize_name(name) != canonicalize_name(PROJECT) and canonicalize_name(name) not in pins:
+        if key[0] != canonicalize_name(PROJECT) and key[0] not in pins:
             missing.append(name)
         dist = metadata.distribution(name)
         for text in dist.requires or []:
