@@ -365,6 +365,31 @@ def _point_blocked(v, pts64, low, high, box_lo, box_hi, sph_c, sph_r2):
 
 
 @njit(cache=True, nogil=True, inline="always", _nrt=False)
+def _vertex_blocked(v, low, high, box_lo, box_hi):
+    """Is the recalled point v (a row of float32) outside the bounds (NaN too) or in a box
+    (closed)?  Then no path with v as a vertex is clear by the exact check: the bounds by
+    its own comparisons, a box because the slab test of a segment ending at v meets the box
+    at t = 1 (see :func:`_points_blocked`); and a path that :func:`_refine` completes keeps
+    each point it recalls as a vertex, with the segments on both sides of it tested (a
+    chord with an end in a box is never straightened).  Spheres are left to the exact check
+    (its closest-point test rounds otherwise).  :func:`_point_blocked`'s test without
+    spheres, on no scratch."""
+    for c in range(v.shape[0]):
+        if not (low[c] <= v[c] <= high[c]):  # NaN too
+            return True
+    for o in range(box_lo.shape[0]):
+        inside = True
+        for c in range(v.shape[0]):
+            p = np.float64(v[c])
+            if p < box_lo[o, c] or p > box_hi[o, c]:
+                inside = False
+                break
+        if inside:
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _points_blocked(pts, span, pts64, low, high, box_lo, box_hi):
     """Is a point pts[k * span] (0 < k * span < last) outside the bounds or in a box?  Each
     ends a segment of :func:`_mixed`, whose exact check (:func:`_span_free`) then fails
@@ -424,8 +449,10 @@ def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, 
             for r in range(n_experts):
                 e = order[r]
                 if adaptive:
-                    _refine(W, b, e, n_experts, m_e, depth, top - 1, lo, top, pts, pts64, x,
-                            h0, h1, margin, box_lo, box_hi, sph_c, sph_r2, open_)
+                    if not _refine(W, b, e, n_experts, m_e, depth, top - 1, lo, top, pts, pts64,
+                                   x, h0, h1, margin, box_lo, box_hi, sph_c, sph_r2, open_, True,
+                                   low, high):
+                        continue  # a recalled point outside the bounds or in a box
                 else:
                     _node_point(W, b, _net_of(n_seg + sgi, e, n_experts, m_e), lo, lo + span,
                                 lo + span // 2, pts, x, h0, h1)
@@ -555,7 +582,7 @@ def _coarse_length(pts, stride):
 
 @njit(cache=True, nogil=True, inline="always", _nrt=False)
 def _refine(W, b, expert, n_experts, m_e, depth, known, lo, level0, pts, pts64, x, h0, h1,
-            margin, box_lo, box_hi, sph_c, sph_r2, open_):
+            margin, box_lo, box_hi, sph_c, sph_r2, open_, early, low, high):
     """Complete the span of pts that a node of level ``level0`` splits, from pts[lo] to
     pts[lo + 2^(depth - level0 + 1)] (its ends set; the levels up to ``known`` already
     recalled), coarse to fine with ``expert``'s networks, running a node's network only
@@ -566,7 +593,16 @@ def _refine(W, b, expert, n_experts, m_e, depth, known, lo, level0, pts, pts64, 
 
     Every point it recalls is the one the full hierarchy recalls (a node's inputs are its
     span's ends, which are the same), so where the full span is clear this one is too,
-    and no longer; the caller checks the result exactly."""
+    and no longer; the caller checks the result exactly.
+
+    ``early``: stop, the span left unfinished, at the first point recalled outside the
+    bounds (``low``, ``high``) or in a box, and return False: the exact check of the span
+    would fail there (:func:`_vertex_blocked`), so every answer is the same.  Else (and
+    without ``early``) True.  Set where a try is unlikely to be clear: in the mix search
+    (:func:`_mixed`) and the stitch's halves (:func:`_answer`'s ``early``);
+    :func:`_grouped_tries` makes the same test from its second round on.  A query's first
+    try goes without it: most first tries are clear, and there the test is all cost
+    (``bench/batch_split.py`` splits a batch's time by how its queries were answered)."""
     dim = pts.shape[1]
     m = 1 << depth
     span = m >> (level0 - 1)
@@ -594,9 +630,12 @@ def _refine(W, b, expert, n_experts, m_e, depth, known, lo, level0, pts, pts64, 
             if level > known:
                 _node_point(W, b, _net_of(n + i, expert, n_experts, m_e), ia, ib, t, pts, x,
                             h0, h1)
+                if early and _vertex_blocked(pts[t], low, high, box_lo, box_hi):
+                    return False
             for c in range(dim):
                 pts64[t, c] = pts[t, c]
             open_[t] = True
+    return True
 
 
 @njit(cache=True, nogil=True, inline="always", _nrt=False)
@@ -678,7 +717,8 @@ def _copy_ends(cand, out):
 
 @njit(cache=True, nogil=True, _nrt=False)
 def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, high, box_lo,
-            box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work, tried=0, full=True):
+            box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work, tried=0, full=True,
+            early=False):
     """Answer one query into out (m, dim); returns (chosen expert, verified).
 
     The experts are tried in the order of the gate's scores (the expert it expects
@@ -708,7 +748,10 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     where a span was recalled and, where one was straightened, a chord that clears every
     obstacle by the margin).  Only the experts' level-1 points are recalled into cand
     (:func:`_stitch` splits at them) and (PENDING, False) returned, out holding scratch:
-    :func:`_full_pass` then gives the unverified answer where it is needed."""
+    :func:`_full_pass` then gives the unverified answer where it is needed.
+
+    ``early`` (the stitch's halves): each adaptive try stops at its first point recalled
+    outside the bounds or in a box (:func:`_refine`), with the same answers."""
     h0, h1, x, pts64, open_, keys, order = work
     dim = start.shape[0]
     m = 1 << depth
@@ -741,8 +784,9 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     if adaptive:
         for r in range(tried, n_experts):
             e = order[r]
-            _refine(W, b, e, n_experts, m_e, depth, top, 0, 1, cand[e], pts64, x, h0, h1,
-                    margin, box_lo, box_hi, sph_c, sph_r2, open_)
+            if not _refine(W, b, e, n_experts, m_e, depth, top, 0, 1, cand[e], pts64, x, h0, h1,
+                           margin, box_lo, box_hi, sph_c, sph_r2, open_, early, low, high):
+                continue  # (early) a recalled point outside the bounds or in a box
             if _refined_free(cand[e], pts64, open_, low, high, box_lo, box_hi, sph_c, sph_r2):
                 _copy_path(cand, e, out)
                 return e, True
@@ -846,11 +890,11 @@ def _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
         mid = cand[e, half]
         if not _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth - 1, start, mid, low, high,
                        box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand2, first, hwork,
-                       0, False)[1]:
+                       0, False, True)[1]:
             continue
         if not _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth - 1, mid, goal, low, high,
                        box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand2, second, hwork,
-                       0, False)[1]:
+                       0, False, True)[1]:
             continue
         for v in range(half + 1):
             for c in range(dim):
@@ -925,7 +969,7 @@ def _group_scratch(W, GW, n_experts, m1, dim):
             np.empty(n_items, dtype=np.int64), np.empty(max(W.shape[1], 1) + 1, dtype=np.int64),
             np.empty((GROUP, 2 * dim), dtype=np.float32),
             np.empty((GROUP, width), dtype=np.float32), np.empty((GROUP, width), dtype=np.float32),
-            np.empty((GROUP, width), dtype=np.float32))
+            np.empty((GROUP, width), dtype=np.float32), np.empty(PLAN_BLOCK, dtype=np.bool_))
 
 
 @njit(cache=True, nogil=True, inline="always", _nrt=False)
@@ -952,9 +996,14 @@ def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
     them, and a level's spans depend only on the levels above).  For the others
     verified[i] is False and out[i] holds scratch; they had :func:`_group_rounds` tries,
     for :func:`_answer` (``tried``) to go on from.  Only with a gate or one expert, and where
-    recall straightens (:func:`_straightens`)."""
+    recall straightens (:func:`_straightens`).
+
+    From the second round on (a query whose first try was not clear), a try stops at its
+    first point recalled outside the bounds or in a box (:func:`_vertex_blocked`: its exact
+    check would fail), so the answers are the same; the first round goes without the
+    test, as most first tries are clear."""
     h0, h1, x = work[0], work[1], work[2]
-    pts64, open_, orders, keys, active, items, by_net, count, xg, h0g, h1g, yg = gwork
+    pts64, open_, orders, keys, active, items, by_net, count, xg, h0g, h1g, yg, dead = gwork
     dim = starts.shape[1]
     m = 1 << depth
     nq = hi - lo
@@ -985,6 +1034,7 @@ def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
         for a in range(n_active):
             q = active[a]
             i = lo + q
+            dead[q] = False
             for v in range(m + 1):
                 open_[q, v] = False
             open_[q, 0] = True
@@ -1000,6 +1050,8 @@ def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
             n_items = 0
             for a in range(n_active):
                 q = active[a]
+                if dead[q]:  # this try met a blocked point: not clear, its spans left
+                    continue
                 i = lo + q
                 for s in range(n):
                     ia = s * step
@@ -1052,13 +1104,15 @@ def _grouped_tries(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals,
                     for c in range(dim):
                         pts64[q, t, c] = out[lo + q, t, c]
                     open_[q, t] = True
+                    if rnd > 0 and _vertex_blocked(out[lo + q, t], low, high, box_lo, box_hi):
+                        dead[q] = True
                 k0 = k1
         still = 0
         for a in range(n_active):
             q = active[a]
             i = lo + q
-            if _refined_free(out[i], pts64[q], open_[q], low, high, box_lo, box_hi, sph_c,
-                             sph_r2):
+            if not dead[q] and _refined_free(out[i], pts64[q], open_[q], low, high, box_lo,
+                                             box_hi, sph_c, sph_r2):
                 verified[i] = True
                 chosen[i] = orders[q, rnd]
             else:

@@ -687,7 +687,7 @@ def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
     closed box, and only where the exact check of every segment ending at that point
     fails: points inside boxes, on their faces and corners, outside the bounds or NaN,
     each the end of segments from many directions, some of them just outside."""
-    from pipeline.fastpath import _point_blocked, _points_blocked, _segments_hit
+    from pipeline.fastpath import _point_blocked, _points_blocked, _segments_hit, _vertex_blocked
 
     def inside(p, lo, hi):  # in the closed box lo..hi (rows: any of several boxes); NaN is not
         return bool(((lo <= p) & (p <= hi)).all(axis=-1).any())
@@ -712,6 +712,8 @@ def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
             got = _points_blocked(pts, 1, np.empty((3, dim)), low, high, box_lo, box_hi)
             in_bounds = inside(p, low, high)
             assert got == (not in_bounds or inside(p, box_lo, box_hi)), (dim, p)
+            # a try's own test of a recalled point (fastpath._refine's ``early``): the same
+            assert _vertex_blocked(p, low, high, box_lo, box_hi) == got, (dim, p)
             if not got:
                 continue
             blocked += 1
@@ -741,6 +743,62 @@ def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
             assert got == want, (dim, p)
             seen[want] += 1
         assert min(seen) > 20
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_try_stops_early_only_where_the_exact_check_would_fail(dim):
+    """fastpath._refine with ``early`` (the mix search, the stitch's halves, the grouped
+    tries after the first) stops a try at its first point recalled outside the bounds or in
+    a box.  On random networks among random boxes and spheres, each try completed with and
+    without it: where it does not stop, the same points and the same open spans, to the
+    bit; where it stops, the try without it ends not clear by the exact check.  Both
+    happen, stops in a box (every point in the bounds) among them."""
+    from pipeline.fastpath import _refine, _refined_free, _scratch
+
+    rng = np.random.default_rng(40 + dim)
+    depth, hidden = 4, 16
+    m, n_nets = 2**depth, 2**depth - 1
+    sizes = [(2 * dim, hidden), (hidden, hidden), (hidden, dim)]
+    layers = [(rng.normal(0, 1 / np.sqrt(a), (n_nets, a, b)).astype(np.float32),
+               rng.normal(0, 0.1, (n_nets, b)).astype(np.float32)) for a, b in sizes]
+    layers[-1] = (0.25 * layers[-1][0], layers[-1][1])  # offsets of a fraction of the chord
+    box_lo = rng.uniform(-0.8, 0.6, (6, dim))
+    obstacles = ([{"box": {"low": lo.tolist(), "high": (lo + rng.uniform(0.1, 0.35, dim)).tolist()}}
+                  for lo in box_lo]
+                 + [{"sphere": {"center": rng.uniform(-0.7, 0.7, dim).tolist(), "radius": 0.15}}
+                    for _ in range(2)])
+    env = parse_env({"name": "random", "dimension": dim,
+                     "bounds": {"low": [-1.0] * dim, "high": [1.0] * dim},
+                     "start_region": {"low": [-1.0] * dim, "high": [1.0] * dim},
+                     "goal_region": {"low": [-1.0] * dim, "high": [1.0] * dim},
+                     "inflation": 0.02, "obstacles": obstacles})
+    model = Model(depth, dim, np.full(dim, -1.0), np.full(dim, 1.0), layers, card={},
+                  env_json=json.dumps(env.to_json()))
+    W, b = model._nets
+    low, high, blo, bhi, sph_c, sph_r2 = model.obstacles.args()
+    seen = {"same": 0, "same and clear": 0, "stopped": 0, "stopped in a box": 0}
+    for _ in range(400):
+        ends = rng.uniform(-0.95, 0.95, (2, dim)).astype(np.float32)
+        runs = []
+        for early in (False, True):
+            h0, h1, x, pts64, open_, _, _ = _scratch(W, model._gate[0], 1, m + 1, dim)
+            pts = np.zeros((m + 1, dim), np.float32)
+            pts[0], pts[m] = ends
+            done = _refine(W, b, 0, 1, model.m_e, depth, 0, 0, 1, pts, pts64, x, h0, h1,
+                           model.margin, blo, bhi, sph_c, sph_r2, open_, early, low, high)
+            runs.append((done, pts, open_.copy(), pts64))
+        (full_done, ref, ref_open, ref64), (done, pts, open_, _) = runs
+        assert full_done  # without ``early`` every try is completed
+        clear = _refined_free(ref, ref64, ref_open, low, high, blo, bhi, sph_c, sph_r2)
+        if done:
+            assert np.array_equal(pts, ref) and np.array_equal(open_, ref_open)
+            seen["same"] += 1
+            seen["same and clear"] += bool(clear)
+        else:
+            assert not clear
+            seen["stopped"] += 1
+            seen["stopped in a box"] += bool(((ref >= low) & (ref <= high)).all())
+    assert min(seen.values()) >= 10, seen
 
 
 @pytest.mark.parametrize("first, box_on_m1", [(0, False), (1, False), (1, True)])
