@@ -44,6 +44,7 @@ stages:
       - pipeline/geometry.py
       - pipeline/hashing.py
       - pipeline/inputs.py
+      - pipeline/kernel_cache.py
       - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
@@ -97,6 +98,7 @@ stages:
       - pipeline/fastpath.py
       - pipeline/geometry.py
       - pipeline/inputs.py
+      - pipeline/kernel_cache.py
       - pipeline/parallel.py
       - pipeline/params.py
       - pipeline/paths.py
@@ -131,6 +133,7 @@ stages:
       - pipeline/fastpath.py
       - pipeline/geometry.py
       - pipeline/inputs.py
+      - pipeline/kernel_cache.py
       - pipeline/params.py
       - pipeline/paths.py
       - pipeline/procs.py
@@ -158,6 +161,7 @@ stages:
       - pipeline/geometry.py
       - pipeline/hashing.py
       - pipeline/inputs.py
+      - pipeline/kernel_cache.py
       - pipeline/modelcard.py
       - pipeline/nets.py
       - pipeline/params.py
@@ -193,6 +197,7 @@ stages:
       - pipeline/fastpath.py
       - pipeline/geometry.py
       - pipeline/inputs.py
+      - pipeline/kernel_cache.py
       - pipeline/mcap_export.py
       - pipeline/modelcard.py
       - pipeline/nets.py

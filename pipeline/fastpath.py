@@ -6,7 +6,9 @@ dispatching its ~50 calls per query than computing (FINDINGS.md: 24 us for
 depth 3).  numba compiles the whole query (every expert's hierarchy, the
 candidate lengths, the exact check of each candidate against the real
 obstacles, the choice) into one call.  The kernels are cached on disk
-(``cache=True``), so only the first use on a machine pays the compile.
+(``cache=True``) in a folder per version of this file that every copy of the code
+on the machine shares (:mod:`pipeline.kernel_cache`), so only the first use of a
+version on a machine pays the compile.
 
 Conventions (shared with :mod:`pipeline.recall`):
 
@@ -35,6 +37,11 @@ from llvmlite import ir
 from numba import njit, prange, types
 from numba.core import cgutils
 from numba.extending import intrinsic
+
+from . import kernel_cache
+
+kernel_cache.install()  # before the first @njit(cache=True) below: its locator is chosen then
+kernel_cache.announce_compiles()
 
 
 MAX_MIXES = 64  # choices of experts above the last expert level that _mixed tries (K at 2 levels)

@@ -127,19 +127,16 @@ def procs_in(path: Path, *needles: bytes) -> list[int]:
     return found
 
 
-def make_workspace(tmp_path: Path, kernels: bool = True) -> Workspace:
-    """A fresh copy of the project in ``tmp_path/ws``.  With ``kernels`` it also holds the
-    numba kernels that a first run of the pipeline compiled (see :func:`finished_run`),
-    as a user's checkout does after its first run; the bytes of every artefact are the same,
-    a tiny `pipeline run all` takes a third of the time (numba compiles for a minute)."""
+def make_workspace(tmp_path: Path) -> Workspace:
+    """A fresh copy of the project in ``tmp_path/ws``.  Its numba kernels are the ones any
+    copy of the same code compiled on this machine (pipeline.kernel_cache: a folder per
+    version of pipeline/fastpath.py), as a user's second checkout finds them."""
     ws = tmp_path / "ws"
     ws.mkdir()
     for name in ("pipeline", "stages"):
         shutil.copytree(ROOT / name, ws / name, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / "dvc.yaml", ws / "dvc.yaml")
     shutil.copytree(ROOT / "data" / "envs", ws / "data" / "envs")
-    if kernels:
-        _copy_kernels(finished_run().path, ws)
     return Workspace(ws)
 
 
@@ -152,21 +149,6 @@ _SESSION: dict = {}
 def _session_tmp(tmp_path_factory):
     _SESSION["factory"] = tmp_path_factory
     yield
-
-
-def _kernel_files(ws: Path) -> list[Path]:
-    return [f for name in ("pipeline", "stages") if (ws / name / "__pycache__").is_dir()
-            for f in (ws / name / "__pycache__").iterdir() if f.suffix in (".nbi", ".nbc")]
-
-
-def _copy_kernels(src: Path, dst: Path) -> None:
-    """numba's on-disk cache (``cache=True``) sits in ``__pycache__`` beside the source and is
-    keyed by the source file's mtime and size, which copytree keeps: a copy of the code can
-    use the compiled kernels of another copy, and recompiles any file it edits."""
-    for f in _kernel_files(src):
-        rel = f.relative_to(src)
-        (dst / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(f, dst / rel)
 
 
 class FinishedRun(Workspace):
@@ -182,11 +164,11 @@ class FinishedRun(Workspace):
 
 def finished_run() -> FinishedRun:
     """The session's one `pipeline run all` on TINY_2D with TINY_PARAMS, made on first use
-    (a real cold run, numba compiling); later workspaces get its compiled kernels."""
+    (numba compiling the kernels where no run of this code on the machine has)."""
     if "finished" not in _SESSION:
         factory = _SESSION.get("factory")
         base = factory.mktemp("finished") if factory else Path(__import__("tempfile").mkdtemp())
-        ws = make_workspace(base, kernels=False)
+        ws = make_workspace(base)
         ws.write_params(ws.write_env(TINY_2D))
         run = FinishedRun(ws.path)
         run.proc = ws.cli("run", "all", check=True)

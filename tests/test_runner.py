@@ -392,10 +392,11 @@ def test_ctrl_c_while_the_next_stage_waits_gives_one_line_and_no_traceback(ws2d)
     assert not ws2d.file("b.json").exists() and not _launchers_left(ws2d)
 
 
-def test_the_waiting_interpreter_loads_the_kernels_an_earlier_run_compiled(ws2d):
+def test_the_waiting_interpreter_loads_the_kernels_an_earlier_run_compiled(ws2d, finished):
     """pipeline.launch loads, while it waits, the numba kernels that the session's finished
-    run compiled (this workspace holds them, as a checkout does after its first run): from
-    the cache, for this CPU, with nothing compiled; and it stops as soon as told to."""
+    run compiled (in the folder that every copy of this code shares, as a checkout finds
+    them after a first run): from the cache, for this CPU, with nothing compiled; and it
+    stops as soon as told to."""
     code = """
 import json
 import stages.midpoints  # noqa: F401  (imports pipeline.fastpath at module level)

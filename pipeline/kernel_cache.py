@@ -1,0 +1,174 @@
+"""Where numba keeps the compiled kernels of :mod:`pipeline.fastpath`: one folder per version
+of the source file, shared by every copy of the code on this machine.
+
+numba's own cache (``cache=True``) sits in ``__pycache__`` beside the source, so each
+checkout, each workspace of ``bench/suite.py`` and each test workspace compiles the
+recall kernels afresh: on this project's 2-core machine that is most of a first
+`pipeline run all` (the train stage took 152 s of which 8 s training; a warm rerun of
+every stage 25 s).  numba's cache index is keyed by a hash of the source file's
+contents (numba >= 0.61), so the compiled code of one copy is valid for any other with
+the same bytes; this locator puts it in ``<cache>/<module>-<sha256 of the file>/``,
+where ``<cache>`` is ``$LMLN_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/lmln-pipeline/kernels``,
+else ``~/.cache/lmln-pipeline/kernels``.  A change to the file is a new folder (the old
+ones can be deleted at any time: they are only compiled code).  Nothing else is shared:
+numba's index still checks the numba version, the CPU and each kernel's signature.
+
+Where ``NUMBA_CACHE_DIR`` is set, numba's own locator for it is left to do what the user
+asked; where the folder cannot be written, numba's usual ``__pycache__`` is used.  Only
+this package's files are located here; every other library's kernels go where numba
+puts them.  This goes through numba's cache classes: with a numba that lacks them,
+:func:`install` does nothing and the kernels are cached in ``__pycache__`` as before.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import time
+from pathlib import Path
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def cache_root() -> Path:
+    """The folder that holds one sub-folder of kernels per version of a source file."""
+    explicit = os.environ.get("LMLN_KERNEL_CACHE")
+    if explicit:
+        return Path(explicit).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "lmln-pipeline" / "kernels"
+
+
+@functools.lru_cache(maxsize=None)
+def _digest(path: str, mtime_ns: int, size: int) -> str:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def version_dir(py_file: str | Path) -> Path:
+    """Where the kernels of this version (these bytes) of ``py_file`` are kept."""
+    st = os.stat(py_file)
+    return cache_root() / f"{Path(py_file).stem}-{_digest(str(py_file), st.st_mtime_ns, st.st_size)[:20]}"
+
+
+_LOCATOR = None
+
+
+def _locator_class():
+    """The locator class, built on numba's (None where this numba has no such classes)."""
+    global _LOCATOR
+    if _LOCATOR is not None:
+        return _LOCATOR
+    try:
+        from numba.core.caching import _CacheLocator, _SourceFileBackedLocatorMixin
+    except ImportError:
+        return None
+
+    class SharedKernelLocator(_SourceFileBackedLocatorMixin, _CacheLocator):
+        """The kernels of this package's files, in :func:`version_dir` (the mixin's source
+        stamp, numba's content hash of the file, validates the index as numba's own
+        locators do)."""
+
+        def __init__(self, py_func, py_file):
+            self._py_file = py_file
+            self._lineno = py_func.__code__.co_firstlineno
+            self._cache_path = str(version_dir(py_file))
+
+        def get_cache_path(self):
+            return self._cache_path
+
+        @classmethod
+        def from_function(cls, py_func, py_file):
+            if os.environ.get("NUMBA_CACHE_DIR"):
+                return None  # the user chose numba's own folder
+            try:
+                ours = Path(py_file).resolve().parent == PACKAGE_DIR
+            except OSError:
+                return None
+            # numba's mixin: None where the folder cannot be made or written (then the next
+            # locator, numba's __pycache__ one, is tried)
+            return super().from_function(py_func, py_file) if ours else None
+
+    _LOCATOR = SharedKernelLocator
+    return _LOCATOR
+
+
+def install() -> bool:
+    """Put the shared locator first in numba's list (before the first ``@njit(cache=True)``
+    of this package is decorated: the locator is chosen then).  True where it is in place."""
+    cls = _locator_class()
+    try:
+        from numba.core.caching import CacheImpl
+    except ImportError:
+        return False
+    if cls is None:
+        return False
+    if CacheImpl._locator_classes[:1] != [cls]:
+        CacheImpl._locator_classes = [cls] + [c for c in CacheImpl._locator_classes if c is not cls]
+    return True
+
+
+_NOTICE = None
+SLOW_COMPILE_S = 5.0  # a compile that took longer is reported when it ends
+
+
+def announce_compiles() -> None:
+    """Say on stderr (:func:`pipeline.progress.say`) when numba starts compiling one of this
+    package's kernels, once per process, and how long each compile that took over
+    ``SLOW_COMPILE_S`` took: on a machine that has not run this version of the code
+    before, a stage would otherwise sit silent for a minute or more.  A kernel loaded
+    from the cache is no compile and says nothing.  Through numba's event API
+    (``numba.core.event``); without it, nothing is said."""
+    global _NOTICE
+    if _NOTICE is not None:
+        return
+    try:
+        from numba.core import event
+    except ImportError:
+        return
+
+    class CompileNotice(event.Listener):
+        def __init__(self):
+            self.depth = 0  # compiles nest: a kernel compiles the kernels it calls
+            self.started = 0.0
+            self.said = False
+
+        def on_start(self, ev):
+            self.depth += 1
+            if self.depth != 1 or not _ours(ev):
+                return
+            self.started = time.perf_counter()
+            if not self.said:
+                self.said = True
+                from .progress import say
+
+                where = getattr(getattr(ev.data["dispatcher"], "_cache", None), "_cache_path",
+                                None)
+                keep = f"; later runs load them from {where}" if where else ""
+                say(f"numba: compiling the kernels of {Path(_source(ev)).name} for this machine, "
+                    f"once per version of the code (a minute or two on 2 cores){keep}")
+
+        def on_end(self, ev):
+            self.depth -= 1
+            if self.depth != 0 or not _ours(ev):
+                return
+            took = time.perf_counter() - self.started
+            if took > SLOW_COMPILE_S:
+                from .progress import say
+
+                say(f"numba: compiled {ev.data['dispatcher'].py_func.__name__} in {took:.0f} s")
+
+    _NOTICE = CompileNotice()
+    event.register("numba:compile", _NOTICE)
+
+
+def _source(ev) -> str:
+    return ev.data["dispatcher"].py_func.__code__.co_filename
+
+
+def _ours(ev) -> bool:
+    try:
+        return Path(_source(ev)).resolve().parent == PACKAGE_DIR
+    except (KeyError, AttributeError, OSError):
+        return False
