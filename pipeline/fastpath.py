@@ -179,6 +179,22 @@ def _layer_g(typingctx, W, b, layer, net, x, y, relu, n_out, n_in):
     return None if sig is None else (sig, _layer_codegen(GROUP, GROUP_RUN))
 
 
+@intrinsic
+def _runtime(typingctx, value):
+    """``value`` as a run-time value, not a compile-time constant.  numba compiles a kernel
+    once per literal argument value a caller passes (``_answer(..., 0, False, True)`` and
+    ``_answer(..., tried, full)`` are two kernels, each compiled with everything it calls
+    inlined): passed through this, every caller shares one.  Measured on a cold cache
+    (this project's 2-core machine, paper2d's model): _answer compiled three times
+    (15-42 s each) and _mixed twice (11-14 s each) before; the answers are the same bits."""
+    plain = types.unliteral(value)
+
+    def codegen(context, builder, signature, args):
+        return context.cast(builder, args[0], value, plain)
+
+    return plain(value), codegen
+
+
 @njit(cache=True, nogil=True, fastmath=True, inline="always", _nrt=False)
 def _dense(W, b, layer, net, x, y, relu, n_out, n_in):
     """y = W[layer, net, :n_out, :n_in] x + b[layer, net, :n_out] (ReLU where ``relu``), a layer
@@ -800,7 +816,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
         _copy_ends(cand, out)
         if n_experts > 1 and _mixed(W, b, order, n_experts, m_e, depth, levels, out, pts64, x,
                                     h0, h1, low, high, box_lo, box_hi, sph_c, sph_r2, MAX_MIXES,
-                                    margin, True, open_):
+                                    margin, _runtime(True), open_):
             return MIXED, True
         if not full:
             for e in range(n_experts):
@@ -815,7 +831,7 @@ def _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
     if not adaptive and n_experts > 1 and _mixed(W, b, order, n_experts, m_e, depth, levels,
                                                  out, pts64, x, h0, h1, low, high, box_lo,
                                                  box_hi, sph_c, sph_r2, MAX_MIXES, margin,
-                                                 False, open_):
+                                                 _runtime(False), open_):
         return MIXED, True
     _copy_path(cand, best, out)
     return best, False
@@ -897,11 +913,11 @@ def _stitch(W, b, GW, Gb, use_gate, n_experts, m_e, depth, start, goal, low, hig
         mid = cand[e, half]
         if not _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth - 1, start, mid, low, high,
                        box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand2, first, hwork,
-                       0, False, True)[1]:
+                       _runtime(0), _runtime(False), _runtime(True))[1]:
             continue
         if not _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth - 1, mid, goal, low, high,
                        box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand2, second, hwork,
-                       0, False, True)[1]:
+                       _runtime(0), _runtime(False), _runtime(True))[1]:
             continue
         for v in range(half + 1):
             for c in range(dim):
@@ -953,8 +969,8 @@ def _plan_one(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends, low, high, bo
     cand = np.empty((n_experts, out.shape[0], out.shape[1]), dtype=np.float32)
     work = _scratch(W, GW, n_experts, out.shape[0], out.shape[1])
     e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low, high,
-                    box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work, 0,
-                    not stitch)
+                    box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand, out, work,
+                    _runtime(0), not stitch, _runtime(False))
     if ok or not stitch:
         return e, ok
     return _unanswered(W, b, GW, Gb, use_gate, n_experts, m_e, depth, ends[0], ends[1], low,
@@ -1169,7 +1185,7 @@ def _plan_many(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts, goals, low
             i = left[k]
             e, ok = _answer(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i], goals[i],
                             low, high, box_lo, box_hi, sph_c, sph_r2, margin, adaptive, cand,
-                            out[i], work, tried, not stitch)
+                            out[i], work, tried, not stitch, _runtime(False))
             if not ok and stitch:
                 e, ok = _unanswered(W, b, GW, Gb, use_gate, n_experts, m_e, depth, starts[i],
                                     goals[i], low, high, box_lo, box_hi, sph_c, sph_r2, margin,
