@@ -146,8 +146,8 @@ def announce_compiles() -> None:
                 where = getattr(getattr(ev.data["dispatcher"], "_cache", None), "_cache_path",
                                 None)
                 keep = f"; later runs load them from {where}" if where else ""
-                say(f"numba: compiling the kernels of {Path(_source(ev)).name} for this machine, "
-                    f"once per version of the code (a minute or two on 2 cores){keep}")
+                say(f"numba: compiling {Path(_source(ev)).name} kernels that this machine has not "
+                    f"compiled for this version of the code{keep}")
 
         def on_end(self, ev):
             self.depth -= 1

@@ -48,7 +48,7 @@ def test_two_copies_of_the_code_share_one_compile_and_an_edit_gets_its_own(tmp_p
     a, b = _copy(tmp_path / "a"), _copy(tmp_path / "b")
     first, said = _probe(a, LMLN_KERNEL_CACHE=str(cache))
     assert first["misses"] == 1 and first["hits"] == 0  # compiled here
-    assert "numba: compiling the kernels of fastpath.py" in said and str(cache) in said
+    assert "numba: compiling fastpath.py kernels" in said and str(cache) in said
     (version,) = cache.iterdir()  # one folder: this version of fastpath.py
     assert version.name.startswith("fastpath-") and first["path"] == str(version)
     assert any(version.glob("fastpath._poly_length-*.nbi")) and not _in_tree(a)
