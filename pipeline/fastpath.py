@@ -391,12 +391,13 @@ def _point_blocked(v, pts64, low, high, box_lo, box_hi, sph_c, sph_r2):
 def _vertex_blocked(v, low, high, box_lo, box_hi):
     """Is the recalled point v (a row of float32) outside the bounds (NaN too) or in a box
     (closed)?  Then no path with v as a vertex is clear by the exact check: the bounds by
-    its own comparisons, a box because the slab test of a segment ending at v meets the box
-    at t = 1 (see :func:`_points_blocked`); and a path that :func:`_refine` completes keeps
+    its own comparisons, a box (a closed set) because the slab test of a segment ending at v
+    meets the box at t = 1 (rounding is monotone: the difference of two float32 values is
+    exact in float64); and a path that :func:`_refine` completes keeps
     each point it recalls as a vertex, with the segments on both sides of it tested (a
     chord with an end in a box is never straightened).  Spheres are left to the exact check
-    (its closest-point test rounds otherwise).  :func:`_point_blocked`'s test without
-    spheres, on no scratch."""
+    (its closest-point test rounds otherwise).  :func:`_point_blocked`'s answer without
+    spheres (it tests the segment from v to itself), on no scratch."""
     for c in range(v.shape[0]):
         if not (low[c] <= v[c] <= high[c]):  # NaN too
             return True
@@ -413,17 +414,13 @@ def _vertex_blocked(v, low, high, box_lo, box_hi):
 
 
 @njit(cache=True, nogil=True, inline="always", _nrt=False)
-def _points_blocked(pts, span, pts64, low, high, box_lo, box_hi):
-    """Is a point pts[k * span] (0 < k * span < last) outside the bounds or in a box?  Each
-    ends a segment of :func:`_mixed`, whose exact check (:func:`_span_free`) then fails
-    for every completion of it: outside the bounds by the same comparisons; in a box (a
-    closed set) because the slab test of a segment ending at a point in the box meets
-    it at t = 1 (rounding is monotone: the difference of two float32 values is exact in
-    float64), so a choice with such a point is passed over with the answers unchanged.
-    Spheres are left to the exact check (its closest-point test rounds otherwise).
-    pts64's first two rows are scratch."""
+def _points_blocked(pts, span, low, high, box_lo, box_hi):
+    """Is a point pts[k * span] (0 < k * span < last) outside the bounds or in a box
+    (:func:`_vertex_blocked`)?  Each ends a segment of :func:`_mixed`, whose exact check
+    (:func:`_span_free`) then fails for every completion of it, so a choice with such a
+    point is passed over with the answers unchanged."""
     for t in range(span, pts.shape[0] - 1, span):
-        if _point_blocked(pts[t], pts64, low, high, box_lo, box_hi, box_lo[:0], box_lo[:0, 0]):
+        if _vertex_blocked(pts[t], low, high, box_lo, box_hi):
             return True
     return False
 
@@ -463,7 +460,7 @@ def _mixed(W, b, order, n_experts, m_e, depth, top, pts, pts64, x, h0, h1, low, 
             ia = (node - (1 << level)) * step
             _node_point(W, b, _net_of(node, e, n_experts, m_e), ia, ia + step, ia + step // 2,
                         pts, x, h0, h1)
-        if _points_blocked(pts, span, pts64, low, high, box_lo, box_hi):
+        if _points_blocked(pts, span, low, high, box_lo, box_hi):
             continue
         clear = True
         for sgi in range(n_seg):

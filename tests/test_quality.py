@@ -709,11 +709,14 @@ def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
                 p[rng.integers(dim)] = np.nan
             p = p.astype(np.float32)
             pts = np.stack([rng.uniform(-1, 1, dim), p, rng.uniform(-1, 1, dim)]).astype(np.float32)
-            got = _points_blocked(pts, 1, np.empty((3, dim)), low, high, box_lo, box_hi)
+            got = _points_blocked(pts, 1, low, high, box_lo, box_hi)
             in_bounds = inside(p, low, high)
             assert got == (not in_bounds or inside(p, box_lo, box_hi)), (dim, p)
-            # a try's own test of a recalled point (fastpath._refine's ``early``): the same
+            # a try's own test of a recalled point (fastpath._refine's ``early``), and the
+            # exact check's own test of the segment from p to itself (no spheres): the same
             assert _vertex_blocked(p, low, high, box_lo, box_hi) == got, (dim, p)
+            assert _point_blocked(p, np.empty((2, dim)), low, high, box_lo, box_hi,
+                                  np.empty((0, dim)), np.empty(0)) == got, (dim, p)
             if not got:
                 continue
             blocked += 1
@@ -725,7 +728,7 @@ def test_a_mix_passes_over_a_point_that_no_completion_can_clear():
         assert blocked > 100
         # a point in no box and inside the bounds is not blocked
         free = np.array([[-1.0] * dim, [0.99] * dim, [1.0] * dim], np.float32)
-        assert not _points_blocked(free, 1, np.empty((3, dim)), low, high, box_lo[:0], box_hi[:0])
+        assert not _points_blocked(free, 1, low, high, box_lo[:0], box_hi[:0])
         # the stitch's test of a midpoint (fastpath._point_blocked) adds spheres: a point
         # well inside one is blocked, one well outside every sphere and box is not
         sph_c, sph_r2 = rng.uniform(-0.8, 0.8, (4, dim)), rng.uniform(0.01, 0.09, 4)
