@@ -33,8 +33,10 @@ BATCH = 20_000
 
 def export(rev: str, target: Path) -> None:
     """The code of revision ``rev`` (pipeline/) into ``target``."""
-    blob = subprocess.run(["git", "archive", rev, "pipeline"], cwd=ROOT, capture_output=True,
-                          check=True).stdout
+    proc = subprocess.run(["git", "archive", rev, "pipeline"], cwd=ROOT, capture_output=True)
+    if proc.returncode:  # an unknown revision: git's own words, not a traceback
+        sys.exit(f"recall_ab: --against {rev}: {proc.stderr.decode(errors='replace').strip()}")
+    blob = proc.stdout
     with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
         tar.extractall(target, filter="data")
 
