@@ -79,3 +79,26 @@ def test_numba_cache_dir_and_an_unwritable_cache_fall_back_to_numbas_own_locator
     doc, _ = _probe(a, LMLN_KERNEL_CACHE=str(blocker / "kernels"))  # cannot be made
     assert doc["misses"] == 1 and doc["path"] == str(a / "pipeline" / "__pycache__")
     assert any(n.startswith("fastpath._poly_length-") for n in _in_tree(a))
+
+
+def test_each_query_kernel_is_compiled_once_for_all_its_callers(finished):
+    """_answer (one query's tries) is called from the batch kernel, the single-query kernel
+    and the stitch's halves, and _mixed from two places in _answer: numba compiles a kernel
+    once per literal argument value, so each caller that passed a constant made a kernel of
+    its own (three _answer kernels, two _mixed, 15-42 s of compile each).  After both
+    entry points are compiled (here or by an earlier run of this code), the cache index of
+    each holds one signature."""
+    import numpy as np
+
+    from pipeline import fastpath, paths
+    from pipeline.recall import load_model
+
+    model = load_model(finished.file(paths.MODEL_DIR))
+    s = np.tile(model.low + 0.3 * (model.high - model.low), (3, 1)).astype(np.float32)
+    g = np.tile(model.low + 0.7 * (model.high - model.low), (3, 1)).astype(np.float32)
+    for adaptive in (True, False):
+        model.plan(s, g, adaptive=adaptive)
+        model.plan_one(s[0], g[0], adaptive=adaptive)
+    for kernel in (fastpath._answer, fastpath._mixed, fastpath._stitch):
+        index = kernel._cache._cache_file._load_index()
+        assert len({key[0] for key in index}) == 1, (kernel.py_func.__name__, list(index))
