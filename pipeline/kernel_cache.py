@@ -83,12 +83,13 @@ def _locator_class():
             if os.environ.get("NUMBA_CACHE_DIR"):
                 return None  # the user chose numba's own folder
             try:
-                ours = Path(py_file).resolve().parent == PACKAGE_DIR
-            except OSError:
+                if Path(py_file).resolve().parent != PACKAGE_DIR:
+                    return None
+                # numba's mixin: None where the folder cannot be made or written (then the
+                # next locator, numba's __pycache__ one, is tried)
+                return super().from_function(py_func, py_file)
+            except (OSError, RuntimeError):  # (RuntimeError: no home folder to be found)
                 return None
-            # numba's mixin: None where the folder cannot be made or written (then the next
-            # locator, numba's __pycache__ one, is tried)
-            return super().from_function(py_func, py_file) if ours else None
 
     _LOCATOR = SharedKernelLocator
     return _LOCATOR
