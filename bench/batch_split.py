@@ -28,14 +28,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchlib import eval_queries, tiled  # noqa: E402
+from benchlib import best_plan_times, eval_queries, tiled  # noqa: E402
 
 CLASSES = ("first try", "later try", "mix or stitch", "unanswered")
 
@@ -77,14 +76,7 @@ def measure(workspaces, rounds: int = 8, n: int = 20_000) -> dict:
         for bs, bg in sets.values():
             model.plan(bs[:1000], bg[:1000])  # warm-up
         cases.append((ws.name, model, sets, masks, any_full_clear(model, s, g)))
-    best = {name: {k: np.inf for k in sets} for name, _, sets, _, _ in cases}
-    for _ in range(rounds):
-        for name, model, sets, _, _ in cases:
-            for k, (bs, bg) in sets.items():
-                t0 = time.perf_counter()
-                model.plan(bs, bg)
-                best[name][k] = min(best[name][k], (time.perf_counter() - t0) / len(bs))
-        time.sleep(0.2)
+    best = best_plan_times([(name, model, sets) for name, model, sets, _, _ in cases], rounds)
     for name, model, sets, masks, clear in cases:
         whole = best[name]["all"]
         row = {"queries": int(len(next(iter(masks.values())))), "depth": model.depth,

@@ -56,8 +56,6 @@ def batch_rounds(workspaces, rounds: int = 8, n: int = 20_000) -> dict:
     segments, whichever expert answers it).  Per workspace name: {"batch_best_paths_per_s",
     "first_try_share", "first_try_paths_per_s" (None where no query is)}, or {"error":
     message} for a workspace that could not be measured."""
-    import time
-
     from pipeline.recall import load_model
 
     cases, out = [], {}
@@ -76,15 +74,27 @@ def batch_rounds(workspaces, rounds: int = 8, n: int = 20_000) -> dict:
             out[ws.name] = {"error": f"{type(exc).__name__}: {exc}"}
             continue
         cases.append((ws.name, model, sets, float(first.mean())))
-    best = {name: [0.0] * len(sets) for name, _, sets, _ in cases}
+    best = best_plan_times([(name, model, dict(enumerate(sets))) for name, model, sets, _ in cases],
+                           rounds)
+    for name, _, sets, share in cases:
+        out[name] = {"batch_best_paths_per_s": 1.0 / best[name][0], "first_try_share": share,
+                     "first_try_paths_per_s": 1.0 / best[name][1] if len(sets) > 1 else None}
+    return out
+
+
+def best_plan_times(cases, rounds: int) -> dict:
+    """``cases``: [(name, model, {key: (starts, goals)})].  Each batch answered by
+    ``model.plan`` in turn, every case's every batch once a round, for ``rounds`` rounds
+    spread over time (0.2 s apart); the best (least) seconds per query of each:
+    {name: {key: seconds}}."""
+    import time
+
+    best = {name: {k: float("inf") for k in sets} for name, _, sets in cases}
     for _ in range(rounds):
-        for name, model, sets, _ in cases:
-            for i, (bs, bg) in enumerate(sets):
+        for name, model, sets in cases:
+            for k, (bs, bg) in sets.items():
                 t0 = time.perf_counter()
                 model.plan(bs, bg)
-                best[name][i] = max(best[name][i], len(bs) / (time.perf_counter() - t0))
+                best[name][k] = min(best[name][k], (time.perf_counter() - t0) / len(bs))
         time.sleep(0.2)
-    for name, _, sets, share in cases:
-        out[name] = {"batch_best_paths_per_s": best[name][0], "first_try_share": share,
-                     "first_try_paths_per_s": best[name][1] if len(sets) > 1 else None}
-    return out
+    return best
