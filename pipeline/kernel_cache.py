@@ -22,13 +22,16 @@ puts them.  This goes through numba's cache classes: with a numba that lacks the
 
 from __future__ import annotations
 
-import functools
-import hashlib
 import os
 import time
 from pathlib import Path
 
 PACKAGE_DIR = Path(__file__).resolve().parent
+
+try:  # numba's cache classes (numba 0.68): without them, install() does nothing
+    from numba.core.caching import CacheImpl, _CacheLocator, _SourceFileBackedLocatorMixin
+except ImportError:
+    CacheImpl = None
 
 
 def cache_root() -> Path:
@@ -40,73 +43,51 @@ def cache_root() -> Path:
     return Path(base).expanduser() / "lmln-pipeline" / "kernels"
 
 
-@functools.lru_cache(maxsize=None)
-def _digest(path: str, mtime_ns: int, size: int) -> str:
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
-
-
-def version_dir(py_file: str | Path) -> Path:
-    """Where the kernels of this version (these bytes) of ``py_file`` are kept."""
-    st = os.stat(py_file)
-    return cache_root() / f"{Path(py_file).stem}-{_digest(str(py_file), st.st_mtime_ns, st.st_size)[:20]}"
-
-
-_LOCATOR = None
-
-
-def _locator_class():
-    """The locator class, built on numba's (None where this numba has no such classes)."""
-    global _LOCATOR
-    if _LOCATOR is not None:
-        return _LOCATOR
+def _in_package(py_file: str) -> bool:
+    """Is ``py_file`` one of this package's modules?"""
     try:
-        from numba.core.caching import _CacheLocator, _SourceFileBackedLocatorMixin
-    except ImportError:
-        return None
+        return Path(py_file).resolve().parent == PACKAGE_DIR
+    except OSError:
+        return False
+
+
+if CacheImpl is not None:
 
     class SharedKernelLocator(_SourceFileBackedLocatorMixin, _CacheLocator):
-        """The kernels of this package's files, in :func:`version_dir` (the mixin's source
-        stamp, numba's content hash of the file, validates the index as numba's own
-        locators do)."""
+        """The kernels of this package's files, in ``cache_root()/<module>-<hash>``: the
+        hash is the mixin's source stamp, numba's SHA-256 of the file's bytes, which also
+        validates the index as in numba's own locators."""
 
         def __init__(self, py_func, py_file):
             self._py_file = py_file
             self._lineno = py_func.__code__.co_firstlineno
-            self._cache_path = str(version_dir(py_file))
+            stamp = self.get_source_stamp()
+            if not isinstance(stamp, bytes):  # a numba whose stamp is not a content hash
+                raise OSError("no content hash to name the folder by")
+            self._cache_path = str(cache_root() / f"{Path(py_file).stem}-{stamp.hex()[:20]}")
 
         def get_cache_path(self):
             return self._cache_path
 
         @classmethod
         def from_function(cls, py_func, py_file):
-            if os.environ.get("NUMBA_CACHE_DIR"):
-                return None  # the user chose numba's own folder
-            try:
-                if Path(py_file).resolve().parent != PACKAGE_DIR:
-                    return None
-                # numba's mixin: None where the folder cannot be made or written (then the
-                # next locator, numba's __pycache__ one, is tried)
+            if os.environ.get("NUMBA_CACHE_DIR") or not _in_package(py_file):
+                return None  # the user chose numba's own folder, or not our code
+            try:  # numba's mixin: None where the folder cannot be made or written (then
+                # the next locator, numba's __pycache__ one, is tried)
                 return super().from_function(py_func, py_file)
             except (OSError, RuntimeError):  # (RuntimeError: no home folder to be found)
                 return None
-
-    _LOCATOR = SharedKernelLocator
-    return _LOCATOR
 
 
 def install() -> bool:
     """Put the shared locator first in numba's list (before the first ``@njit(cache=True)``
     of this package is decorated: the locator is chosen then).  True where it is in place."""
-    cls = _locator_class()
-    try:
-        from numba.core.caching import CacheImpl
-    except ImportError:
+    if CacheImpl is None:
         return False
-    if cls is None:
-        return False
-    if CacheImpl._locator_classes[:1] != [cls]:
-        CacheImpl._locator_classes = [cls] + [c for c in CacheImpl._locator_classes if c is not cls]
+    if CacheImpl._locator_classes[:1] != [SharedKernelLocator]:
+        CacheImpl._locator_classes = [SharedKernelLocator] + [
+            c for c in CacheImpl._locator_classes if c is not SharedKernelLocator]
     return True
 
 
@@ -170,6 +151,6 @@ def _source(ev) -> str:
 
 def _ours(ev) -> bool:
     try:
-        return Path(_source(ev)).resolve().parent == PACKAGE_DIR
-    except (KeyError, AttributeError, OSError):
+        return _in_package(_source(ev))
+    except (KeyError, AttributeError):
         return False
